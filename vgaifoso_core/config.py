@@ -1,0 +1,393 @@
+"""One typed, frozen configuration for every run.
+
+Each section is a frozen dataclass whose fields carry a one-line docstring (the comment above them).
+A TOML file may set any subset of the fields; an unknown key or a value of the wrong type is refused
+with a message naming the key, so a typo never silently falls back to a default.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import tomllib
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+ALGORITHMS = ("vgaifo-so", "gaifo", "vgaifo", "tcn", "control-constant", "control-untrained-d")
+"""Imitation algorithms; the two `control-*` ones expose survival bias (DESIGN.md section 4)."""
+
+VISUAL_ALGORITHMS = ("vgaifo-so", "vgaifo", "tcn")
+"""Algorithms that need rendered frames from the imitator's rollouts."""
+
+
+class ConfigError(ValueError):
+    """A configuration that cannot be used; the message names the key and the fix."""
+
+
+@dataclass(frozen=True)
+class CameraConfig:
+    """Where the camera looks from; None keeps the env's own preset (see `rendering.camera_preset`)."""
+
+    # "free" (fixed in the world) or "track" (follows `track_body`); None: the env's preset.
+    mode: str | None = None
+    # Body id the tracking camera follows.
+    track_body: int | None = None
+    # Distance from the look-at point, in metres.
+    distance: float | None = None
+    # Horizontal angle, degrees.
+    azimuth: float | None = None
+    # Vertical angle, degrees (negative looks down).
+    elevation: float | None = None
+    # Point looked at, (x, y, z) metres.
+    lookat: tuple[float, float, float] | None = None
+
+
+@dataclass(frozen=True)
+class EnvConfig:
+    """The environment and its frames."""
+
+    # Any Gymnasium MuJoCo env id.
+    id: str = "InvertedPendulum-v5"
+    # Rendered frame height in pixels.
+    frame_height: int = 64
+    # Rendered frame width in pixels.
+    frame_width: int = 64
+    # Frames per observation stack O_t (the paper uses 3).
+    frame_stack: int = 3
+    # Camera placement; defaults to a per-env preset that keeps the body in view.
+    camera: CameraConfig = field(default_factory=CameraConfig)
+    # Envs stepped in lock-step in one process (the policy acts on them as a batch).
+    num_envs: int = 4
+    # Ignore termination while imitating (fixed horizon); evaluation always uses the standard env.
+    fixed_horizon: bool = False
+
+
+@dataclass(frozen=True)
+class PPOConfig:
+    """PPO, with CleanRL's continuous-action defaults."""
+
+    # Env steps per env per iteration (the batch is rollout_steps * num_envs).
+    rollout_steps: int = 512
+    # Passes over the batch per iteration.
+    epochs: int = 10
+    # Minibatches per pass.
+    minibatches: int = 32
+    # Adam learning rate (annealed linearly to 0 when anneal_lr).
+    learning_rate: float = 3e-4
+    # Anneal the learning rate linearly over total_steps.
+    anneal_lr: bool = True
+    # Discount factor.
+    gamma: float = 0.99
+    # GAE lambda.
+    gae_lambda: float = 0.95
+    # PPO ratio clip.
+    clip_coef: float = 0.2
+    # Clip the value update around the old values, with clip_coef.
+    clip_value: bool = True
+    # Entropy bonus coefficient.
+    entropy_coef: float = 0.0
+    # Value loss coefficient.
+    value_coef: float = 0.5
+    # Global gradient-norm clip.
+    max_grad_norm: float = 0.5
+    # Normalize advantages per minibatch.
+    normalize_advantages: bool = True
+    # Stop an iteration's epochs early when the approximate KL exceeds this (0 disables).
+    target_kl: float = 0.0
+    # Hidden layer widths of the policy and value MLPs.
+    hidden_sizes: tuple[int, ...] = (64, 64)
+    # Initial log standard deviation of the Gaussian policy.
+    init_log_std: float = 0.0
+    # Scale rewards by the running std of the discounted return.
+    normalize_rewards: bool = True
+    # Clip normalized observations to +-this.
+    obs_clip: float = 10.0
+
+
+@dataclass(frozen=True)
+class ObserverConfig:
+    """The state observer S_eta: a CNN from a frame stack to the proprioceptive state."""
+
+    # Adam learning rate.
+    learning_rate: float = 3e-4
+    # N_s: observer epochs per iteration (the paper uses 1, and 20 for HalfCheetah, Walker2d, Swimmer).
+    epochs: int = 1
+    # Minibatches per epoch, each drawn uniformly from the FIFO of the imitator's pairs.
+    minibatches_per_epoch: int = 16
+    # Minibatch size.
+    batch_size: int = 128
+    # The FIFO of the imitator's own (O, s) pairs the observer trains on.
+    fifo_capacity: int = 50_000
+    # Random-shift augmentation in pixels (RAD/DrQ); 0 disables (the default, as in the paper).
+    augment_shift: int = 0
+    # Expert transitions scored per iteration for the discriminator (observer inference cost).
+    expert_transitions_per_iteration: int = 2048
+    # Expert frames (from the privileged states file) used to measure the observer's L2 error.
+    analysis_frames: int = 512
+
+
+@dataclass(frozen=True)
+class DiscriminatorConfig:
+    """The discriminator D: probability that a transition is the imitator's."""
+
+    # Hidden widths of the state-transition MLP (GAIfO, VGAIfO-SO).
+    hidden_sizes: tuple[int, ...] = (100, 100)
+    # Adam learning rate.
+    learning_rate: float = 3e-4
+    # Passes over the imitator batch per iteration.
+    epochs: int = 2
+    # Minibatch size (of imitator and of expert transitions each).
+    batch_size: int = 256
+    # Gradient penalty weight on interpolates (0 disables).
+    gradient_penalty: float = 0.0
+    # Ablation of the paper: the imitator side of D sees true states instead of observer predictions.
+    imitator_true_states: bool = False
+    # Iterations at the start that train D without updating the policy.
+    warmup_iterations: int = 0
+
+
+@dataclass(frozen=True)
+class TCNConfig:
+    """Single-view time-contrastive network baseline."""
+
+    # Embedding size.
+    embedding_dim: int = 32
+    # Triplet margin (on squared distances).
+    margin: float = 0.2
+    # Frames within this many steps of the anchor are positives.
+    positive_window: int = 2
+    # Frames at least this many steps from the anchor are negatives.
+    negative_gap: int = 10
+    # Triplet updates on the demo videos before imitation starts.
+    pretrain_updates: int = 300
+    # Triplets per update.
+    batch_size: int = 64
+    # Adam learning rate.
+    learning_rate: float = 3e-4
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """A whole run: which algorithm, on what, for how long, and the sections above."""
+
+    # One of ALGORITHMS.
+    algo: str = "vgaifo-so"
+    # Seed of everything (envs, torch, numpy).
+    seed: int = 0
+    # Env steps of imitator interaction.
+    total_steps: int = 100_000
+    # Demonstration trajectories used from the demo file.
+    num_demos: int = 10
+    # Evaluate (deterministic policy, true reward) every this many iterations.
+    eval_every: int = 1
+    # Episodes per evaluation.
+    eval_episodes: int = 5
+    # Write a checkpoint every this many iterations (and always at the end).
+    checkpoint_every: int = 5
+    # Stop once an evaluation reaches this normalized return (0 disables). Uses evaluation only.
+    stop_at_normalized_return: float = 0.0
+    # "auto" (CUDA when present), "cpu" or "cuda".
+    device: str = "auto"
+    # Torch threads per process: 1, since parallelism across processes beats it on small CPUs.
+    torch_threads: int = 1
+    env: EnvConfig = field(default_factory=EnvConfig)
+    ppo: PPOConfig = field(default_factory=PPOConfig)
+    observer: ObserverConfig = field(default_factory=ObserverConfig)
+    discriminator: DiscriminatorConfig = field(default_factory=DiscriminatorConfig)
+    tcn: TCNConfig = field(default_factory=TCNConfig)
+
+    def __post_init__(self) -> None:
+        validate(self)
+
+    @property
+    def batch_steps(self) -> int:
+        """Env steps collected per iteration."""
+        return self.ppo.rollout_steps * self.env.num_envs
+
+    @property
+    def num_iterations(self) -> int:
+        """Iterations needed to reach total_steps (the last one may overshoot by less than a batch)."""
+        return max(1, -(-self.total_steps // self.batch_steps))
+
+    @property
+    def is_visual(self) -> bool:
+        """Whether the imitator's rollouts must render frames."""
+        return self.algo in VISUAL_ALGORITHMS
+
+    @property
+    def ppo_minibatch_size(self) -> int:
+        return self.batch_steps // self.ppo.minibatches
+
+
+def validate(cfg: TrainConfig) -> None:
+    """Refuse values no run can use, with the key named."""
+    checks = [
+        (cfg.algo in ALGORITHMS, "algo", f"must be one of {', '.join(ALGORITHMS)}"),
+        (cfg.total_steps > 0, "total_steps", "must be positive"),
+        (cfg.num_demos > 0, "num_demos", "must be positive"),
+        (cfg.eval_every > 0, "eval_every", "must be positive"),
+        (cfg.eval_episodes > 0, "eval_episodes", "must be positive"),
+        (cfg.checkpoint_every > 0, "checkpoint_every", "must be positive"),
+        (cfg.device in ("auto", "cpu", "cuda"), "device", "must be auto, cpu or cuda"),
+        (cfg.torch_threads > 0, "torch_threads", "must be positive"),
+        (cfg.env.frame_height >= 16 and cfg.env.frame_width >= 16, "env.frame_height/frame_width",
+         "must be at least 16 pixels"),
+        (cfg.env.frame_stack >= 1, "env.frame_stack", "must be at least 1"),
+        (cfg.env.num_envs >= 1, "env.num_envs", "must be at least 1"),
+        (cfg.env.camera.mode in (None, "free", "track"), "env.camera.mode", "must be free or track"),
+        (cfg.ppo.rollout_steps >= 1, "ppo.rollout_steps", "must be positive"),
+        (cfg.ppo.minibatches >= 1 and cfg.batch_steps % cfg.ppo.minibatches == 0, "ppo.minibatches",
+         f"must divide the batch of {cfg.batch_steps} steps"),
+        (0.0 < cfg.ppo.gamma <= 1.0, "ppo.gamma", "must be in (0, 1]"),
+        (0.0 <= cfg.ppo.gae_lambda <= 1.0, "ppo.gae_lambda", "must be in [0, 1]"),
+        (cfg.ppo.learning_rate > 0, "ppo.learning_rate", "must be positive"),
+        (cfg.observer.epochs >= 1, "observer.epochs", "must be at least 1"),
+        (cfg.observer.batch_size >= 1, "observer.batch_size", "must be positive"),
+        (cfg.observer.fifo_capacity >= cfg.observer.batch_size, "observer.fifo_capacity",
+         "must hold at least one minibatch"),
+        (cfg.observer.augment_shift >= 0, "observer.augment_shift", "must be >= 0"),
+        (cfg.discriminator.batch_size >= 1, "discriminator.batch_size", "must be positive"),
+        (cfg.discriminator.gradient_penalty >= 0, "discriminator.gradient_penalty", "must be >= 0"),
+        (cfg.tcn.negative_gap > cfg.tcn.positive_window, "tcn.negative_gap", "must exceed tcn.positive_window"),
+    ]
+    for ok, key, why in checks:
+        if not ok:
+            raise ConfigError(f"config key '{key}' {why}")
+
+
+# ----------------------------------------------------------------------------------------------
+# Loading from TOML and from flat overrides
+
+
+def _coerce(value: Any, hint: Any, key: str) -> Any:
+    """Check `value` against the type hint and convert lists to tuples; refuse anything else."""
+    origin = typing.get_origin(hint)
+    if origin in (types.UnionType, typing.Union):
+        args = typing.get_args(hint)
+        if value is None and type(None) in args:
+            return None
+        errors = []
+        for arg in args:
+            if arg is type(None):
+                continue
+            try:
+                return _coerce(value, arg, key)
+            except ConfigError as exc:
+                errors.append(str(exc))
+        raise ConfigError(errors[0] if errors else f"config key '{key}' has an invalid value {value!r}")
+    if origin is tuple:
+        if not isinstance(value, (list, tuple)):
+            raise ConfigError(f"config key '{key}' must be a list, got {type(value).__name__} {value!r}")
+        args = typing.get_args(hint)
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(_coerce(v, args[0], key) for v in value)
+        if len(value) != len(args):
+            raise ConfigError(f"config key '{key}' must have {len(args)} items, got {len(value)}")
+        return tuple(_coerce(v, a, key) for v, a in zip(value, args))
+    if dataclasses.is_dataclass(hint):
+        if isinstance(value, hint):
+            return value
+        if not isinstance(value, dict):
+            raise ConfigError(f"config key '{key}' must be a table, got {type(value).__name__}")
+        return _build(hint, value, prefix=f"{key}.")
+    if hint is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"config key '{key}' must be a number, got {type(value).__name__} {value!r}")
+        return float(value)
+    if hint is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"config key '{key}' must be an integer, got {type(value).__name__} {value!r}")
+        return value
+    if hint is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"config key '{key}' must be true or false, got {type(value).__name__} {value!r}")
+        return value
+    if hint is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"config key '{key}' must be a string, got {type(value).__name__} {value!r}")
+        return value
+    raise ConfigError(f"config key '{key}' has an unsupported type {hint!r}")
+
+
+def _build(cls: type, table: dict[str, Any], prefix: str = "", base: Any = None) -> Any:
+    hints = typing.get_type_hints(cls)
+    names = [f.name for f in dataclasses.fields(cls)]
+    unknown = sorted(set(table) - set(names))
+    if unknown:
+        raise ConfigError(
+            f"unknown config key '{prefix}{unknown[0]}'; valid keys here: {', '.join(prefix + n for n in names)}"
+        )
+    kwargs = {}
+    for name, value in table.items():
+        hint = hints[name]
+        if dataclasses.is_dataclass(hint) and isinstance(value, dict):
+            nested_base = getattr(base, name) if base is not None else None
+            kwargs[name] = _build(hint, value, prefix=f"{prefix}{name}.", base=nested_base)
+        else:
+            kwargs[name] = _coerce(value, hint, prefix + name)
+    if base is not None:
+        return dataclasses.replace(base, **kwargs)
+    return cls(**kwargs)
+
+
+def from_dict(table: dict[str, Any], base: TrainConfig | None = None) -> TrainConfig:
+    """Build a config from nested tables (TOML's shape), on top of `base` or the defaults."""
+    try:
+        return _build(TrainConfig, table, base=base if base is not None else TrainConfig())
+    except TypeError as exc:  # pragma: no cover - dataclass construction guards
+        raise ConfigError(str(exc)) from exc
+
+
+def load_toml(path: str | Path, base: TrainConfig | None = None) -> TrainConfig:
+    """Read a TOML config file; refuses unknown keys and wrong types."""
+    path = Path(path)
+    try:
+        table = tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        raise ConfigError(f"config file {path} does not exist") from None
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        raise ConfigError(f"config file {path} is not valid TOML: {exc}") from None
+    return from_dict(table, base)
+
+
+def to_dict(cfg: Any) -> dict[str, Any]:
+    """Nested plain dict (tuples as lists, None dropped) that `from_dict` reads back to the same config."""
+    out: dict[str, Any] = {}
+    for f in dataclasses.fields(cfg):
+        value = getattr(cfg, f.name)
+        if dataclasses.is_dataclass(value):
+            out[f.name] = to_dict(value)
+        elif isinstance(value, tuple):
+            out[f.name] = list(value)
+        elif value is not None:
+            out[f.name] = value
+    return out
+
+
+def to_toml(cfg: TrainConfig) -> str:
+    """The resolved config as TOML text, for the run folder."""
+    lines: list[str] = []
+
+    def fmt(v: Any) -> str:
+        if isinstance(v, bool):
+            return "true" if v else "false"
+        if isinstance(v, str):
+            return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+        if isinstance(v, list):
+            return "[" + ", ".join(fmt(x) for x in v) + "]"
+        return repr(v)
+
+    def emit(table: dict[str, Any], name: str) -> None:
+        scalars = {k: v for k, v in table.items() if not isinstance(v, dict)}
+        if name:
+            lines.append(f"\n[{name}]")
+        for k, v in scalars.items():
+            lines.append(f"{k} = {fmt(v)}")
+        for k, v in table.items():
+            if isinstance(v, dict):
+                emit(v, f"{name}.{k}" if name else k)
+
+    emit(to_dict(cfg), "")
+    return "\n".join(lines).lstrip() + "\n"
