@@ -1,0 +1,76 @@
+"""Atomic, pickle-free checkpoints.
+
+A checkpoint is a nested dict of tensors, numbers, strings and lists. Numpy arrays are stored as
+tensors and come back as numpy, so `torch.load(weights_only=True)` can read every file: nothing in
+a checkpoint can execute code when loaded.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+_NDARRAY = "__ndarray__"
+
+
+def _encode(tree: Any) -> Any:
+    if isinstance(tree, np.ndarray):
+        return {_NDARRAY: torch.from_numpy(tree.copy(order="C"))}  # copy keeps 0-d arrays 0-d
+    if isinstance(tree, np.generic):
+        return tree.item()
+    if isinstance(tree, dict):
+        return {k: _encode(v) for k, v in tree.items()}
+    if isinstance(tree, (list, tuple)):
+        return [_encode(v) for v in tree]
+    return tree
+
+
+def _decode(tree: Any) -> Any:
+    if isinstance(tree, dict):
+        if set(tree) == {_NDARRAY}:
+            return tree[_NDARRAY].numpy()
+        return {k: _decode(v) for k, v in tree.items()}
+    if isinstance(tree, list):
+        return [_decode(v) for v in tree]
+    return tree
+
+
+class CheckpointError(ValueError):
+    """A checkpoint that cannot be read; the message names the file."""
+
+
+def save_checkpoint(path: str | Path, tree: dict) -> Path:
+    """Write to a temp file in the same folder, fsync, then rename: a crash leaves the old file intact."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            torch.save(_encode(tree), f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.chmod(tmp, 0o644)  # mkstemp makes 0600; checkpoints are ordinary files
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
+
+
+def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") -> dict:
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"checkpoint {path} does not exist")
+    try:
+        tree = torch.load(path, map_location=map_location, weights_only=True)
+    except Exception as exc:  # torch raises several types for truncated or foreign files
+        raise CheckpointError(f"checkpoint {path} is corrupt or truncated ({type(exc).__name__}); "
+                              "resume from an earlier checkpoint or start a new run") from None
+    if not isinstance(tree, dict):
+        raise CheckpointError(f"checkpoint {path} does not hold a checkpoint dict")
+    return _decode(tree)

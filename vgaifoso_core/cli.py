@@ -1,0 +1,222 @@
+"""The `vgaifoso` command line: experts, demos, training and evaluation.
+
+Every user error ends in one line on stderr naming the problem and the fix, and exit status 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+
+from . import config as config_mod
+from .checkpoint import CheckpointError
+from .config import ConfigError, EnvConfig, TrainConfig
+from .demos import DemoError, StatesPurpose, load_demo_video, load_expert_states, save_demos, states_path_for
+from .paths import REPO_ROOT, cache_dir, safe_name
+
+EXPERT_CONFIGS = REPO_ROOT / "configs" / "experts"
+DEFAULT_DEMO_EPISODES = 20  # the paper's largest demo count, so 1/5/10/20 all come from one recording
+
+
+def _log(line: str) -> None:
+    print(line, file=sys.stderr, flush=True)
+
+
+def _load_config(path: str | None, base: TrainConfig | None = None) -> TrainConfig:
+    return config_mod.load_toml(path, base) if path else (base or TrainConfig())
+
+
+def _with_overrides(cfg: TrainConfig, args: argparse.Namespace) -> TrainConfig:
+    changes = {}
+    for flag, key in (("total_steps", "total_steps"), ("seed", "seed"), ("algo", "algo"), ("num_demos", "num_demos"),
+                      ("device", "device")):
+        value = getattr(args, flag, None)
+        if value is not None:
+            changes[key] = value
+    if getattr(args, "env", None):
+        changes["env"] = replace(cfg.env, id=args.env)
+    return replace(cfg, **changes)
+
+
+# -- expert --------------------------------------------------------------------------------------
+
+
+def cmd_expert_train(args: argparse.Namespace) -> int:
+    from .envs import make_env
+    from .experts import expert_path, train_expert
+
+    preset = EXPERT_CONFIGS / f"{safe_name(args.env, 'env id')}.toml"
+    base = config_mod.load_toml(preset) if preset.is_file() and not args.config else None
+    cfg = _with_overrides(_load_config(args.config, base), args)
+    make_env(cfg.env).close()  # an unknown env id fails here, before anything is written
+    out = Path(args.out) if args.out else expert_path(cfg.env.id)
+    _log(f"training a PPO expert for {cfg.env.id}: {cfg.total_steps} steps, seed {cfg.seed} -> {out}")
+    meta = train_expert(cfg, out, log=_log)
+    print(json.dumps({k: meta[k] for k in ("env", "mean_return", "std_return", "training_steps", "wall_time_s")}))
+    return 0
+
+
+def cmd_expert_eval(args: argparse.Namespace) -> int:
+    from .experts import evaluate_expert, load_expert
+
+    expert = load_expert(args.env, Path(args.experts) if args.experts else None)
+    result = evaluate_expert(expert, args.episodes, seed=args.seed)
+    out = {"env": args.env, "mean_return": result.mean_return, "std_return": result.std_return,
+           "episodes": args.episodes}
+    print(json.dumps(out) if args.json else f"{args.env}: mean return {result.mean_return:.1f} +- {result.std_return:.1f} "
+          f"over {args.episodes} episodes")
+    return 0
+
+
+# -- demos ---------------------------------------------------------------------------------------
+
+
+def record_to_file(env_cfg: EnvConfig, episodes: int, out: Path, seed: int, overwrite: bool = False) -> Path:
+    from .experts import load_expert, record_demos
+
+    expert = load_expert(env_cfg.id)
+    _log(f"recording {episodes} demos of the {env_cfg.id} expert at {env_cfg.frame_height}x{env_cfg.frame_width} -> {out}")
+    video, states = record_demos(expert.act, env_cfg, episodes, seed, log=_log)
+    return save_demos(out, video, states, overwrite=overwrite)
+
+
+def cmd_demos_record(args: argparse.Namespace) -> int:
+    cfg = _with_overrides(_load_config(args.config), args)
+    env_cfg = replace(cfg.env, frame_height=args.frame_size or cfg.env.frame_height,
+                      frame_width=args.frame_size or cfg.env.frame_width)
+    path = record_to_file(env_cfg, args.episodes, Path(args.out), args.seed, overwrite=args.overwrite)
+    video = load_demo_video(path, expect=env_cfg)
+    print(json.dumps({"video": str(path), "expert_states": str(states_path_for(path)),
+                      "episodes": video.num_episodes, "mean_return": video.mean_return, "frames": video.num_frames}))
+    return 0
+
+
+def default_demos(env_cfg: EnvConfig) -> Path:
+    """Demos of the shipped expert for this env and frame setup, recorded once and cached."""
+    key = json.dumps(config_mod.to_dict(replace(env_cfg, num_envs=1, fixed_horizon=False)), sort_keys=True)
+    digest = hashlib.sha256(key.encode()).hexdigest()[:10]
+    path = cache_dir() / "demos" / f"{safe_name(env_cfg.id)}-{digest}-n{DEFAULT_DEMO_EPISODES}.npz"
+    if not path.is_file():
+        path.parent.mkdir(parents=True, exist_ok=True)
+        record_to_file(env_cfg, DEFAULT_DEMO_EPISODES, path, seed=2024)
+    return path
+
+
+# -- train / eval --------------------------------------------------------------------------------
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    from .envs import make_env
+    from .reporting import plot_learning_curve, side_by_side_video
+    from .trainer import ImitationTrainer
+
+    cfg = _with_overrides(_load_config(args.config), args)
+    make_env(cfg.env).close()
+    out = Path(args.out) if args.out else REPO_ROOT / "runs" / f"{cfg.algo}-{cfg.env.id}-s{cfg.seed}-{time.strftime('%Y%m%d-%H%M%S')}"
+    if (out / "checkpoint.pt").exists():
+        raise ValueError(f"{out} already holds a run; choose another --out (nothing was overwritten)")
+    demos_path = Path(args.demos) if args.demos else default_demos(cfg.env)
+    demo = load_demo_video(demos_path, expect=cfg.env)
+    expert_states = None
+    needs_states = {"gaifo": StatesPurpose.GAIFO_PRIVILEGED, "vgaifo-so": StatesPurpose.OBSERVER_ANALYSIS,
+                    "control-untrained-d": StatesPurpose.OBSERVER_ANALYSIS}.get(cfg.algo)
+    if needs_states is not None and (cfg.algo == "gaifo" or states_path_for(demos_path).is_file()):
+        expert_states = load_expert_states(demos_path, demo, needs_states)
+    trainer = ImitationTrainer(cfg, demo, expert_states, out, log=_log)
+    summary = trainer.run()
+    curve = plot_learning_curve(out, f"{cfg.algo} on {cfg.env.id}")
+    video = side_by_side_video(out, trainer.demo, trainer.acting.deterministic_action, cfg.env)
+    _log(f"done: normalized return {summary.get('normalized_return', float('nan')):.3f} after {summary['env_steps']} env steps "
+         f"in {summary['wall_time_s']:.0f}s; curve {curve}; video {video}; metrics {out / 'metrics.jsonl'}")
+    print(json.dumps({**summary, "run_dir": str(out), "learning_curve": str(curve), "video": str(video)}))
+    return 0
+
+
+def cmd_eval(args: argparse.Namespace) -> int:
+    from .evaluation import run_episodes
+    from .returns import normalized_return
+    from .trainer import load_run_policy
+
+    policy, cfg, tree = load_run_policy(Path(args.run_dir))
+    result = run_episodes(policy.deterministic_action, cfg.env, args.episodes, seed=args.seed)
+    out = {"normalized_return": normalized_return(result.mean_return, tree["random_return"], tree["demonstrator_return"]),
+           "mean_return": result.mean_return, "std_return": result.std_return, "env_steps": int(tree["env_steps"]),
+           "algo": cfg.algo, "env": cfg.env.id, "episodes": args.episodes}
+    print(json.dumps(out) if args.json else " ".join(f"{k}={v}" for k, v in out.items()))
+    return 0
+
+
+# -- parser --------------------------------------------------------------------------------------
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="vgaifoso", description=__doc__.splitlines()[0])
+    sub = p.add_subparsers(dest="command", required=True)
+
+    expert = sub.add_parser("expert", help="train or evaluate demonstrators").add_subparsers(dest="expert_command", required=True)
+    et = expert.add_parser("train", help="PPO on the true reward")
+    et.add_argument("--env", required=True)
+    et.add_argument("--config", help="TOML config (default: configs/experts/<ENV>.toml when present)")
+    et.add_argument("--total-steps", type=int)
+    et.add_argument("--seed", type=int)
+    et.add_argument("--out", help="expert folder (default: experts/<ENV>)")
+    et.set_defaults(func=cmd_expert_train)
+    ee = expert.add_parser("eval", help="mean return of a shipped expert")
+    ee.add_argument("--env", required=True)
+    ee.add_argument("--episodes", type=int, default=10)
+    ee.add_argument("--seed", type=int, default=1000)
+    ee.add_argument("--experts", help="experts folder (default: the shipped experts/)")
+    ee.add_argument("--json", action="store_true")
+    ee.set_defaults(func=cmd_expert_eval)
+
+    demos = sub.add_parser("demos", help="record video demonstrations").add_subparsers(dest="demos_command", required=True)
+    dr = demos.add_parser("record", help="render the shipped expert")
+    dr.add_argument("--env", required=True)
+    dr.add_argument("--episodes", type=int, default=DEFAULT_DEMO_EPISODES)
+    dr.add_argument("--out", required=True, help="video file (.npz); the expert's states go beside it")
+    dr.add_argument("--config", help="TOML config whose [env] section sets frame size and camera")
+    dr.add_argument("--frame-size", type=int)
+    dr.add_argument("--seed", type=int, default=2024)
+    dr.add_argument("--overwrite", action="store_true")
+    dr.set_defaults(func=cmd_demos_record)
+
+    tr = sub.add_parser("train", help="imitate from video demonstrations")
+    tr.add_argument("--algo", choices=config_mod.ALGORITHMS)
+    tr.add_argument("--env")
+    tr.add_argument("--demos", help="demo video file (default: recorded from the shipped expert, cached)")
+    tr.add_argument("--config", help="TOML config; flags override it")
+    tr.add_argument("--total-steps", type=int)
+    tr.add_argument("--num-demos", type=int)
+    tr.add_argument("--seed", type=int)
+    tr.add_argument("--device", choices=("auto", "cpu", "cuda"))
+    tr.add_argument("--out", help="run folder (default: runs/<algo>-<env>-s<seed>-<time>)")
+    tr.set_defaults(func=cmd_train)
+
+    ev = sub.add_parser("eval", help="evaluate a run's latest policy on the true reward")
+    ev.add_argument("run_dir")
+    ev.add_argument("--episodes", type=int, default=10)
+    ev.add_argument("--seed", type=int, default=777)
+    ev.add_argument("--json", action="store_true")
+    ev.set_defaults(func=cmd_eval)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except (ConfigError, DemoError, CheckpointError, FileNotFoundError, ValueError) as exc:
+        print(f"vgaifoso: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("vgaifoso: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

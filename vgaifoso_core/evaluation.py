@@ -1,0 +1,78 @@
+"""Evaluation on the true env reward: deterministic policy, the standard env, and normalized return.
+
+The env reward is read here and only here (and by expert training): imitators are scored with it,
+never trained on it.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable
+from dataclasses import dataclass, replace
+
+import gymnasium
+import numpy as np
+
+from .config import EnvConfig
+from .envs import PairedEnv
+from .paths import cache_dir
+from .returns import normalized_return
+
+ActFn = Callable[[np.ndarray], np.ndarray]
+
+
+@dataclass(frozen=True)
+class EvalResult:
+    returns: tuple[float, ...]
+    lengths: tuple[int, ...]
+
+    @property
+    def mean_return(self) -> float:
+        return float(np.mean(self.returns))
+
+    @property
+    def std_return(self) -> float:
+        return float(np.std(self.returns))
+
+
+def run_episodes(act: ActFn, env_cfg: EnvConfig, episodes: int, seed: int) -> EvalResult:
+    """Episodes of the standard env (termination as the env defines it), seeds seed, seed+1, ..."""
+    env = PairedEnv(replace(env_cfg, fixed_horizon=False), seed=seed, render=False, for_evaluation=True)
+    returns, lengths = [], []
+    try:
+        for ep in range(episodes):
+            state, _ = env.reset(seed=seed + ep)
+            total, length, done = 0.0, 0, False
+            while not done:
+                step = env.step(act(state))
+                total += step.reward
+                length += 1
+                state = step.state
+                done = step.terminated or step.truncated
+            returns.append(total)
+            lengths.append(length)
+    finally:
+        env.close()
+    return EvalResult(tuple(returns), tuple(lengths))
+
+
+def random_return(env_cfg: EnvConfig, episodes: int = 50, seed: int = 12345) -> float:
+    """Mean return of uniform random actions, measured once per env id and cached on disk."""
+    key = f"{env_cfg.id}|gymnasium-{gymnasium.__version__}|{episodes}|{seed}"
+    path = cache_dir() / "random_returns.json"
+    table = json.loads(path.read_text()) if path.is_file() else {}
+    if key not in table:
+        env = PairedEnv(env_cfg, seed=seed, render=False, for_evaluation=True)
+        low, high = env.action_low, env.action_high
+        env.close()
+        rng = np.random.default_rng(seed)
+        result = run_episodes(lambda _s: rng.uniform(low, high), env_cfg, episodes, seed)
+        table[key] = result.mean_return
+        tmp = path.with_suffix(".tmp")
+        tmp.write_text(json.dumps(table, indent=1, sort_keys=True))
+        tmp.replace(path)
+    return float(table[key])
+
+
+def normalize(mean_return: float, env_cfg: EnvConfig, demonstrator_return: float) -> float:
+    return normalized_return(mean_return, random_return(env_cfg), demonstrator_return)

@@ -1,0 +1,151 @@
+"""Demonstrators: PPO on the true reward, saved as small pickle-free files, and their demo recordings.
+
+An expert folder `experts/<ENV>/` holds `policy.pt` (tensors only: network and observation
+statistics) and `expert.json` (env id, training config, steps, seed, wall time, measured return).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import gymnasium
+import numpy as np
+import torch
+
+from . import config as config_mod
+from .checkpoint import load_checkpoint, save_checkpoint
+from .config import EnvConfig, TrainConfig
+from .demos import DemoVideo, ExpertStates, camera_to_dict
+from .envs import PairedEnv
+from .evaluation import EvalResult, random_return, run_episodes
+from .paths import experts_dir, safe_name
+from .ppo import Policy, PPOLearner
+from .rollout import RolloutCollector
+from .seeding import seed_everything
+
+POLICY_FILE = "policy.pt"
+META_FILE = "expert.json"
+EXPERT_CONFIG_KEYS = ("seed", "total_steps", "eval_every", "eval_episodes", "torch_threads", "env", "ppo")
+
+
+@dataclass
+class Expert:
+    policy: Policy
+    meta: dict
+
+    @property
+    def env_id(self) -> str:
+        return self.meta["env"]
+
+    def act(self, state: np.ndarray) -> np.ndarray:
+        return self.policy.deterministic_action(state)
+
+
+def expert_path(env_id: str, root: Path | None = None) -> Path:
+    return (root or experts_dir()) / safe_name(env_id, "env id")
+
+
+def save_expert(folder: Path, policy: Policy, meta: dict) -> None:
+    folder.mkdir(parents=True, exist_ok=True)
+    save_checkpoint(folder / POLICY_FILE, {
+        "network": policy.net.state_dict(), "obs_rms": policy.obs_rms.state_dict(),
+        "state_dim": policy.obs_rms.mean.shape[0], "action_dim": policy.net.actor_log_std.shape[0],
+        "hidden_sizes": list(policy.cfg.hidden_sizes),
+    })
+    tmp = folder / (META_FILE + ".tmp")
+    tmp.write_text(json.dumps(meta, indent=2, sort_keys=True) + "\n")
+    tmp.replace(folder / META_FILE)
+
+
+def load_expert(env_id: str, root: Path | None = None) -> Expert:
+    folder = expert_path(env_id, root)
+    if not (folder / POLICY_FILE).is_file() or not (folder / META_FILE).is_file():
+        shipped = sorted(p.name for p in (root or experts_dir()).glob("*") if (p / META_FILE).is_file())
+        raise FileNotFoundError(
+            f"no expert for {env_id} in {folder.parent}; shipped: {', '.join(shipped) or 'none'}. "
+            f"Train one with `vgaifoso expert train --env {env_id}`"
+        )
+    meta = json.loads((folder / META_FILE).read_text())
+    tree = load_checkpoint(folder / POLICY_FILE)
+    cfg = config_mod.PPOConfig(hidden_sizes=tuple(tree["hidden_sizes"]))
+    policy = Policy(int(tree["state_dim"]), int(tree["action_dim"]), cfg)
+    policy.net.load_state_dict(tree["network"])
+    policy.obs_rms.load_state_dict(tree["obs_rms"])
+    return Expert(policy, meta)
+
+
+def evaluate_expert(expert: Expert, episodes: int, seed: int = 1000) -> EvalResult:
+    return run_episodes(expert.act, EnvConfig(id=expert.env_id), episodes, seed)
+
+
+def train_expert(cfg: TrainConfig, out: Path, log: Callable[[str], None] = print) -> dict:
+    """PPO on the env's true reward; keeps the policy with the best deterministic evaluation."""
+    seed_everything(cfg.seed, cfg.torch_threads)
+    envs = [PairedEnv(cfg.env, seed=cfg.seed + i, render=False) for i in range(cfg.env.num_envs)]
+    collector = RolloutCollector(envs, replay=None, seed=cfg.seed)
+    learner = PPOLearner(collector.state_dim, collector.action_dim, cfg.ppo, cfg.env.num_envs)
+    generator = torch.Generator().manual_seed(cfg.seed)
+    start = time.time()
+    best = (-np.inf, None, 0)
+    recent: list[float] = []
+    for it in range(cfg.num_iterations):
+        rollout = collector.collect(learner.policy, cfg.ppo.rollout_steps, generator)
+        recent = (recent + [r for r, _ in rollout.finished_episodes])[-20:]
+        metrics = learner.update(rollout.batch, rollout.env_rewards, progress=it / cfg.num_iterations, generator=generator)
+        if (it + 1) % cfg.eval_every == 0 or it + 1 == cfg.num_iterations:
+            result = run_episodes(learner.policy.deterministic_action, cfg.env, cfg.eval_episodes, seed=10_000 + it)
+            if result.mean_return >= best[0]:
+                best = (result.mean_return, learner.policy.weights(), collector.total_steps)
+            log(f"expert {cfg.env.id} it {it + 1}/{cfg.num_iterations} steps {collector.total_steps} "
+                f"train-return {np.mean(recent) if recent else float('nan'):.1f} eval {result.mean_return:.1f} "
+                f"best {best[0]:.1f} kl {metrics['approx_kl']:.4f} {time.time() - start:.0f}s")
+    collector.close()
+    policy = Policy(collector.state_dim, collector.action_dim, cfg.ppo)
+    policy.load_weights(best[1])
+    final = run_episodes(policy.deterministic_action, cfg.env, 10, seed=1000)
+    meta = {
+        "env": cfg.env.id, "algorithm": "ppo", "training_steps": collector.total_steps,
+        "best_checkpoint_steps": best[2], "seed": cfg.seed, "wall_time_s": round(time.time() - start, 1),
+        "mean_return": final.mean_return, "std_return": final.std_return, "eval_episodes": 10,
+        "random_return": random_return(cfg.env), "gymnasium": gymnasium.__version__,
+        "config": {k: v for k, v in config_mod.to_dict(cfg).items() if k in EXPERT_CONFIG_KEYS},
+    }
+    save_expert(out, policy, meta)
+    return meta
+
+
+def record_demos(act: Callable[[np.ndarray], np.ndarray], env_cfg: EnvConfig, episodes: int, seed: int,
+                 log: Callable[[str], None] | None = None) -> tuple[DemoVideo, ExpertStates]:
+    """Render `episodes` of a deterministic policy: the video (frames only) and, apart, its true states."""
+    env = PairedEnv(env_cfg, seed=seed, render=True, for_evaluation=True)
+    frames, states, lengths, returns, seeds = [], [], [], [], []
+    try:
+        for ep in range(episodes):
+            state, frame = env.reset(seed=seed + ep)
+            ep_frames, ep_states, total, done = [frame], [state], 0.0, False
+            while not done:
+                step = env.step(act(state))
+                total += step.reward
+                ep_frames.append(step.frame)
+                ep_states.append(step.state)
+                state = step.state
+                done = step.terminated or step.truncated
+            frames += ep_frames
+            states += ep_states
+            lengths.append(len(ep_frames))
+            returns.append(total)
+            seeds.append(seed + ep)
+            if log:
+                log(f"demo {ep + 1}/{episodes}: return {total:.1f}, {len(ep_frames) - 1} steps")
+        camera = camera_to_dict(env.renderer.camera)
+    finally:
+        env.close()
+    video = DemoVideo(env_id=env_cfg.id, frame_height=env_cfg.frame_height, frame_width=env_cfg.frame_width,
+                      frame_stack=env_cfg.frame_stack, camera=camera, seeds=tuple(seeds), returns=tuple(returns),
+                      episode_lengths=tuple(lengths), frames=np.stack(frames))
+    expert_states = ExpertStates(env_id=env_cfg.id, episode_lengths=tuple(lengths), states=np.stack(states))
+    return video, expert_states

@@ -1,0 +1,251 @@
+"""Imitation reward models: what each algorithm learns from the demonstrations and pays the policy.
+
+Every model sees the imitator's transitions (`ImitatorTransitions`, which carries no env reward by
+construction) and the demonstrations, trains whatever it trains in `update`, then scores the same
+transitions in `rewards`. Which demonstration data a model may read is fixed here:
+- VGAIfO-SO, VGAIfO, TCN and the controls receive the video-only `DemoVideo`;
+- GAIfO receives the expert's true states (the privileged baseline);
+- the observer analysis receives the expert's true states to *measure* the observer, never to train.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from .config import TrainConfig
+from .demos import DemoVideo, ExpertStates
+from .discriminator import Discriminator
+from .frames import stack_indices, stacks_to_channels
+from .observer import StateObserver, mean_l2_error
+from .replay import PairedReplay
+from .tcn import TCNEmbedder
+
+
+@dataclass(frozen=True)
+class ImitatorTransitions:
+    """The imitator's transitions of one iteration, flattened to [M]. No reward field, on purpose."""
+
+    states: np.ndarray  # [M, state_dim] s_t (the imitator's own, true)
+    next_states: np.ndarray  # [M, state_dim] s_{t+1}
+    frame_t: np.ndarray | None  # [M] global replay index of the frame showing s_t (visual algos)
+    frame_t1: np.ndarray | None  # [M] ... showing s_{t+1}
+    time_index: np.ndarray  # [M] steps into the episode at s_{t+1}
+
+    def __len__(self) -> int:
+        return len(self.states)
+
+
+def _concat(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    return np.concatenate([a, b], axis=1)
+
+
+class RewardModel:
+    """Interface: train on an iteration's transitions, then reward them."""
+
+    needs_frames = False
+
+    def update(self, batch: ImitatorTransitions, rng: np.random.Generator, generator: torch.Generator) -> dict[str, float]:
+        return {}
+
+    def rewards(self, batch: ImitatorTransitions) -> np.ndarray:
+        raise NotImplementedError
+
+    def state_dict(self) -> dict:
+        return {}
+
+    def load_state_dict(self, state: dict) -> None:
+        pass
+
+
+class ConstantReward(RewardModel):
+    """Control: +1 per step, whatever happens; on tasks that end when the robot falls this already
+    teaches survival, which is the bias every imitation result must be compared against."""
+
+    def rewards(self, batch: ImitatorTransitions) -> np.ndarray:
+        return np.ones(len(batch))
+
+
+class GAIfOReward(RewardModel):
+    """D over true state transitions on both sides: the expert's states are privileged here."""
+
+    def __init__(self, cfg: TrainConfig, expert_states: ExpertStates, demo_lengths: tuple[int, ...], device: torch.device):
+        self.discriminator = Discriminator.over_states(expert_states.state_dim, cfg.discriminator, device)
+        t, t1 = _episode_transitions(np.asarray(demo_lengths))
+        self.expert_inputs = _concat(expert_states.states[t], expert_states.states[t1])
+
+    def update(self, batch, rng, generator):
+        imitator = _concat(batch.states, batch.next_states)
+        return {f"discriminator_{k}": v for k, v in self.discriminator.update(imitator, self.expert_inputs, rng, generator).items()}
+
+    def rewards(self, batch):
+        return self.discriminator.rewards(_concat(batch.states, batch.next_states))
+
+    def state_dict(self):
+        return {"discriminator": self.discriminator.state_dict()}
+
+    def load_state_dict(self, state):
+        self.discriminator.load_state_dict(state["discriminator"])
+
+
+class VGAIfOSOReward(RewardModel):
+    """The paper's method: observer trained on the imitator's pairs, frozen, then D over (s_hat, s_hat')."""
+
+    needs_frames = True
+
+    def __init__(self, cfg: TrainConfig, state_dim: int, demo: DemoVideo, replay: PairedReplay, device: torch.device,
+                 analysis_states: ExpertStates | None = None, train_discriminator: bool = True):
+        self.cfg = cfg
+        self.stack = cfg.env.frame_stack
+        self.demo = demo
+        self.replay = replay
+        self.train_discriminator = train_discriminator
+        self.observer = StateObserver(3 * self.stack, cfg.env.frame_height, cfg.env.frame_width, state_dim, cfg.observer, device)
+        self.discriminator = Discriminator.over_states(state_dim, cfg.discriminator, device)
+        self.expert_t, self.expert_t1 = demo.transitions()
+        self.analysis_states = analysis_states
+        self._imitator_inputs: np.ndarray | None = None
+        if analysis_states is not None:
+            pick = np.random.default_rng(cfg.seed + 7).choice(
+                demo.num_frames, size=min(cfg.observer.analysis_frames, demo.num_frames), replace=False)
+            self._analysis_idx = np.sort(pick)
+
+    def _predict_replay(self, indices: np.ndarray) -> np.ndarray:
+        unique, inverse = np.unique(indices, return_inverse=True)
+        pred = self.observer.predict(stacks_to_channels(self.replay.stacks(unique, self.stack)))
+        return pred[inverse.reshape(indices.shape)]
+
+    def _predict_demo(self, indices: np.ndarray) -> np.ndarray:
+        unique, inverse = np.unique(indices, return_inverse=True)
+        pred = self.observer.predict(stacks_to_channels(self.demo.stacks(unique)))
+        return pred[inverse.reshape(indices.shape)]
+
+    def _train_observer(self, batch: ImitatorTransitions, rng, generator) -> dict[str, float]:
+        self.observer.observe_states(batch.next_states)
+        ocfg = self.cfg.observer
+        losses = []
+        for _ in range(ocfg.epochs * ocfg.minibatches_per_epoch):
+            idx = self.replay.sample_indices(ocfg.batch_size, rng)
+            frames = stacks_to_channels(self.replay.stacks(idx, self.stack))
+            losses.append(self.observer.train_step(frames, self.replay.states(idx), generator))
+        return {"observer_loss": float(np.mean(losses))}
+
+    def update(self, batch, rng, generator):
+        metrics = self._train_observer(batch, rng, generator)
+        # The observer is frozen from here on: only predictions, no gradient steps, until next iteration.
+        both = np.stack([batch.frame_t, batch.frame_t1])
+        s_hat = self._predict_replay(both)
+        metrics["observer_l2_error_imitator"] = mean_l2_error(s_hat[1], batch.next_states)
+        if self.cfg.discriminator.imitator_true_states:
+            self._imitator_inputs = _concat(batch.states, batch.next_states)
+        else:
+            self._imitator_inputs = _concat(s_hat[0], s_hat[1])
+        pick = rng.integers(0, len(self.expert_t), size=self.cfg.observer.expert_transitions_per_iteration)
+        expert_hat = self._predict_demo(np.stack([self.expert_t[pick], self.expert_t1[pick]]))
+        expert_inputs = _concat(expert_hat[0], expert_hat[1])
+        if self.train_discriminator:
+            d_metrics = self.discriminator.update(self._imitator_inputs, expert_inputs, rng, generator)
+            metrics.update({f"discriminator_{k}": v for k, v in d_metrics.items()})
+        if self.analysis_states is not None:
+            pred = self._predict_demo(self._analysis_idx)
+            metrics["observer_l2_error_expert"] = mean_l2_error(pred, self.analysis_states.states[self._analysis_idx])
+        return metrics
+
+    def rewards(self, batch):
+        assert self._imitator_inputs is not None and len(self._imitator_inputs) == len(batch), "update() first"
+        return self.discriminator.rewards(self._imitator_inputs)
+
+    def state_dict(self):
+        return {"observer": self.observer.state_dict(), "discriminator": self.discriminator.state_dict()}
+
+    def load_state_dict(self, state):
+        self.observer.load_state_dict(state["observer"])
+        self.discriminator.load_state_dict(state["discriminator"])
+
+
+class VGAIfOReward(RewardModel):
+    """D directly over frame transitions: the k+1 frames spanning (O_t, O_{t+1}), through a CNN."""
+
+    needs_frames = True
+
+    def __init__(self, cfg: TrainConfig, demo: DemoVideo, replay: PairedReplay, device: torch.device):
+        self.span = cfg.env.frame_stack + 1
+        self.demo = demo
+        self.replay = replay
+        self.cfg = cfg
+        self.discriminator = Discriminator.over_frames(3 * self.span, cfg.env.frame_height, cfg.env.frame_width,
+                                                       cfg.discriminator, device)
+        _, self.expert_t1 = demo.transitions()
+
+    def _imitator(self, batch) -> np.ndarray:
+        return stacks_to_channels(self.replay.stacks(batch.frame_t1, self.span))
+
+    def update(self, batch, rng, generator):
+        pick = self.expert_t1[rng.integers(0, len(self.expert_t1), size=self.cfg.observer.expert_transitions_per_iteration)]
+        gather = stack_indices(pick, self.demo.frame_episode_start[pick], self.span)
+        expert = stacks_to_channels(self.demo.frames[gather])
+        d_metrics = self.discriminator.update(self._imitator(batch), expert, rng, generator)
+        return {f"discriminator_{k}": v for k, v in d_metrics.items()}
+
+    def rewards(self, batch):
+        return self.discriminator.rewards(self._imitator(batch))
+
+    def state_dict(self):
+        return {"discriminator": self.discriminator.state_dict()}
+
+    def load_state_dict(self, state):
+        self.discriminator.load_state_dict(state["discriminator"])
+
+
+class TCNReward(RewardModel):
+    """Embedding pre-trained on the demo videos, frozen; reward = -distance to the expert at the same time."""
+
+    needs_frames = True
+
+    def __init__(self, cfg: TrainConfig, demo: DemoVideo, replay: PairedReplay, device: torch.device, rng: np.random.Generator):
+        self.replay = replay
+        self.embedder = TCNEmbedder(cfg.env.frame_height, cfg.env.frame_width, cfg.tcn, device)
+        lengths = np.asarray(demo.episode_lengths)
+        self.pretrain_losses = [self.embedder.train_step(demo.frames, lengths, rng) for _ in range(cfg.tcn.pretrain_updates)]
+        self.embedder.set_expert_targets(demo.frames, lengths)
+
+    def update(self, batch, rng, generator):
+        return {"tcn_pretrain_loss_final": float(np.mean(self.pretrain_losses[-10:])) if self.pretrain_losses else 0.0}
+
+    def rewards(self, batch):
+        return self.embedder.rewards(self.replay.frames.frames(batch.frame_t1), batch.time_index)
+
+    def state_dict(self):
+        return {"embedder": self.embedder.state_dict()}
+
+    def load_state_dict(self, state):
+        self.embedder.load_state_dict(state["embedder"])
+
+
+def _episode_transitions(lengths: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(t, t+1) global indices of every transition inside episodes of the given frame counts."""
+    starts = np.concatenate([[0], np.cumsum(lengths)[:-1]])
+    t = np.concatenate([s + np.arange(n - 1) for s, n in zip(starts, lengths)])
+    return t, t + 1
+
+
+def make_reward_model(cfg: TrainConfig, state_dim: int, demo: DemoVideo, replay: PairedReplay | None,
+                      expert_states: ExpertStates | None, device: torch.device, rng: np.random.Generator) -> RewardModel:
+    """The reward model of `cfg.algo`. `expert_states` feeds GAIfO's D, and the observer analysis only."""
+    if cfg.algo == "control-constant":
+        return ConstantReward()
+    if cfg.algo == "gaifo":
+        if expert_states is None:
+            raise ValueError("gaifo needs the expert's true states file beside the demos (it is the privileged baseline)")
+        return GAIfOReward(cfg, expert_states, demo.episode_lengths, device)
+    assert replay is not None, f"{cfg.algo} renders frames: pass the replay"
+    if cfg.algo in ("vgaifo-so", "control-untrained-d"):
+        return VGAIfOSOReward(cfg, state_dim, demo, replay, device, analysis_states=expert_states,
+                              train_discriminator=cfg.algo == "vgaifo-so")
+    if cfg.algo == "vgaifo":
+        return VGAIfOReward(cfg, demo, replay, device)
+    if cfg.algo == "tcn":
+        return TCNReward(cfg, demo, replay, device, rng)
+    raise ValueError(f"unknown algo {cfg.algo}")

@@ -1,0 +1,96 @@
+"""Losses and rewards as pure functions: tensors in, (loss, metrics) out; each has a closed-form test.
+
+Sign convention, everywhere: the discriminator outputs `logits_imitator_is_high`, i.e.
+D = sigmoid(logit) is the probability that a transition is the *imitator's*. The paper's loss is
+-(E_imitator[log D] + E_expert[log(1 - D)]), and the imitator's reward is -log D, which is always
+positive and grows as the discriminator mistakes the imitator for the expert.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+
+
+def ppo_policy_loss(
+    new_log_prob: torch.Tensor, old_log_prob: torch.Tensor, advantages: torch.Tensor, clip_coef: float
+) -> tuple[torch.Tensor, dict[str, float]]:
+    """Clipped surrogate, to minimize: mean(max(-A r, -A clip(r, 1-eps, 1+eps))), r = pi_new / pi_old."""
+    log_ratio = new_log_prob - old_log_prob
+    ratio = log_ratio.exp()
+    unclipped = -advantages * ratio
+    clipped = -advantages * ratio.clamp(1.0 - clip_coef, 1.0 + clip_coef)
+    loss = torch.max(unclipped, clipped).mean()
+    with torch.no_grad():
+        approx_kl = ((ratio - 1.0) - log_ratio).mean().item()  # the low-variance k3 estimator
+        clip_fraction = ((ratio - 1.0).abs() > clip_coef).float().mean().item()
+    return loss, {"approx_kl": approx_kl, "clip_fraction": clip_fraction}
+
+
+def ppo_value_loss(
+    new_values: torch.Tensor, old_values: torch.Tensor, targets: torch.Tensor, clip_coef: float | None
+) -> torch.Tensor:
+    """0.5 * mean squared error; with clip_coef, the max of the plain and the clipped-update errors."""
+    unclipped = (new_values - targets) ** 2
+    if clip_coef is None:
+        return 0.5 * unclipped.mean()
+    clipped_values = old_values + (new_values - old_values).clamp(-clip_coef, clip_coef)
+    clipped = (clipped_values - targets) ** 2
+    return 0.5 * torch.max(unclipped, clipped).mean()
+
+
+def discriminator_loss(
+    logits_imitator_is_high_on_imitator: torch.Tensor,
+    logits_imitator_is_high_on_expert: torch.Tensor,
+) -> tuple[torch.Tensor, dict[str, float]]:
+    """-(E_imitator[log D] + E_expert[log(1 - D)]) with D = sigmoid(logit), each side averaged."""
+    on_imitator = logits_imitator_is_high_on_imitator
+    on_expert = logits_imitator_is_high_on_expert
+    loss_imitator = F.binary_cross_entropy_with_logits(on_imitator, torch.ones_like(on_imitator))
+    loss_expert = F.binary_cross_entropy_with_logits(on_expert, torch.zeros_like(on_expert))
+    loss = loss_imitator + loss_expert
+    with torch.no_grad():
+        acc_imitator = (on_imitator > 0).float().mean().item()
+        acc_expert = (on_expert < 0).float().mean().item()
+        metrics = {
+            "accuracy": 0.5 * (acc_imitator + acc_expert),
+            "accuracy_imitator": acc_imitator,
+            "accuracy_expert": acc_expert,
+            "d_imitator_mean": torch.sigmoid(on_imitator).mean().item(),
+            "d_expert_mean": torch.sigmoid(on_expert).mean().item(),
+        }
+    return loss, metrics
+
+
+def imitation_reward(logits_imitator_is_high: torch.Tensor) -> torch.Tensor:
+    """-log D_imitator = softplus(-logit): positive, computed without log(0)."""
+    return F.softplus(-logits_imitator_is_high)
+
+
+def gradient_penalty(
+    discriminator: torch.nn.Module, imitator_inputs: torch.Tensor, expert_inputs: torch.Tensor, generator: torch.Generator | None = None
+) -> torch.Tensor:
+    """E[(||grad_x D(x)|| - 1)^2] at random interpolates of imitator and expert inputs (WGAN-GP form)."""
+    shape = (imitator_inputs.shape[0],) + (1,) * (imitator_inputs.dim() - 1)
+    alpha = torch.rand(shape, generator=generator, device=imitator_inputs.device, dtype=imitator_inputs.dtype)
+    mixed = (alpha * imitator_inputs + (1.0 - alpha) * expert_inputs).requires_grad_(True)
+    out = discriminator(mixed)
+    (grad,) = torch.autograd.grad(out.sum(), mixed, create_graph=True)
+    return ((grad.flatten(1).norm(dim=1) - 1.0) ** 2).mean()
+
+
+def observer_loss(predicted_normalized: torch.Tensor, target_normalized: torch.Tensor) -> torch.Tensor:
+    """Mean squared error between normalized predicted and true states (each dimension weighs the same)."""
+    return ((predicted_normalized - target_normalized) ** 2).mean()
+
+
+def triplet_loss(anchor: torch.Tensor, positive: torch.Tensor, negative: torch.Tensor, margin: float) -> torch.Tensor:
+    """TCN's loss: mean(max(0, ||a - p||^2 - ||a - n||^2 + margin))."""
+    d_pos = ((anchor - positive) ** 2).sum(dim=1)
+    d_neg = ((anchor - negative) ** 2).sum(dim=1)
+    return F.relu(d_pos - d_neg + margin).mean()
+
+
+def tcn_reward(imitator_embedding: torch.Tensor, expert_embedding: torch.Tensor) -> torch.Tensor:
+    """Negative squared embedding distance to the expert at the same time index (<= 0, 0 is a match)."""
+    return -((imitator_embedding - expert_embedding) ** 2).sum(dim=-1)

@@ -1,0 +1,102 @@
+"""The networks: policy and value MLPs, the frame CNN shared by the observer, VGAIfO's discriminator
+and TCN, and the state-transition discriminator.
+
+Frames enter the CNNs as uint8 [B, H, W, C] (C = 3 * frames) and are viewed as NCHW with channels-last
+memory, which made the CNN about 4x faster to train on our CPUs (DESIGN.md section 3).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+from torch import nn
+
+
+def orthogonal_init(layer: nn.Module, gain: float = math.sqrt(2), bias: float = 0.0) -> nn.Module:
+    nn.init.orthogonal_(layer.weight, gain)
+    nn.init.constant_(layer.bias, bias)
+    return layer
+
+
+def mlp(in_dim: int, hidden: tuple[int, ...], out_dim: int, activation: type[nn.Module], out_gain: float) -> nn.Sequential:
+    layers: list[nn.Module] = []
+    last = in_dim
+    for width in hidden:
+        layers += [orthogonal_init(nn.Linear(last, width)), activation()]
+        last = width
+    layers.append(orthogonal_init(nn.Linear(last, out_dim), gain=out_gain))
+    return nn.Sequential(*layers)
+
+
+class ActorCritic(nn.Module):
+    """Gaussian policy with a state-independent log-std, and a separate value MLP (CleanRL's shape)."""
+
+    def __init__(self, state_dim: int, action_dim: int, hidden: tuple[int, ...] = (64, 64), init_log_std: float = 0.0):
+        super().__init__()
+        self.actor_mean = mlp(state_dim, hidden, action_dim, nn.Tanh, out_gain=0.01)
+        self.critic = mlp(state_dim, hidden, 1, nn.Tanh, out_gain=1.0)
+        self.actor_log_std = nn.Parameter(torch.full((action_dim,), float(init_log_std)))
+
+    def value(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.critic(obs).squeeze(-1)
+
+    def distribution(self, obs: torch.Tensor) -> torch.distributions.Normal:
+        mean = self.actor_mean(obs)
+        return torch.distributions.Normal(mean, self.actor_log_std.expand_as(mean).exp())
+
+    def evaluate(self, obs: torch.Tensor, actions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(log-prob of actions, entropy, value), each [B]."""
+        dist = self.distribution(obs)
+        return dist.log_prob(actions).sum(-1), dist.entropy().sum(-1), self.value(obs)
+
+
+def frames_to_tensor(frames: np.ndarray, device: torch.device) -> torch.Tensor:
+    """uint8 [B, H, W, C] -> float [B, C, H, W] in [0, 1], channels-last in memory."""
+    x = torch.from_numpy(np.ascontiguousarray(frames)).to(device, non_blocking=True)
+    return x.permute(0, 3, 1, 2).float().div_(255.0).contiguous(memory_format=torch.channels_last)
+
+
+class ConvEncoder(nn.Module):
+    """Three convolutions (Nature-DQN widths) and a dense layer: frames -> feature vector."""
+
+    def __init__(self, in_channels: int, height: int, width: int, features: int = 256):
+        super().__init__()
+        self.convs = nn.Sequential(
+            nn.Conv2d(in_channels, 32, 8, stride=4), nn.ReLU(),
+            nn.Conv2d(32, 64, 4, stride=2), nn.ReLU(),
+            nn.Conv2d(64, 64, 3, stride=1), nn.ReLU(),
+            nn.Flatten(),
+        )
+        with torch.no_grad():
+            flat = self.convs(torch.zeros(1, in_channels, height, width)).shape[1]
+        self.dense = nn.Sequential(nn.Linear(flat, features), nn.ReLU())
+        self.out_features = features
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.dense(self.convs(x))
+
+
+class CNNRegressor(nn.Module):
+    """Frames -> a vector: the state observer (out = state_dim), VGAIfO's D (out = 1), TCN (out = embedding)."""
+
+    def __init__(self, in_channels: int, height: int, width: int, out_dim: int):
+        super().__init__()
+        self.encoder = ConvEncoder(in_channels, height, width)
+        self.head = nn.Linear(self.encoder.out_features, out_dim)
+        self.to(memory_format=torch.channels_last)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.head(self.encoder(x))
+
+
+class TransitionDiscriminator(nn.Module):
+    """MLP over (s, s') concatenated; outputs logits_imitator_is_high [B]."""
+
+    def __init__(self, state_dim: int, hidden: tuple[int, ...] = (100, 100)):
+        super().__init__()
+        self.net = mlp(2 * state_dim, hidden, 1, nn.ReLU, out_gain=1.0)
+
+    def forward(self, transitions: torch.Tensor) -> torch.Tensor:
+        return self.net(transitions).squeeze(-1)

@@ -1,0 +1,89 @@
+"""The state observer S_eta: a CNN that maps a frame stack O_t to the proprioceptive state s_t.
+
+It is trained only on the imitator's own (O, s) pairs (self-supervised: the imitator knows its own
+state) and then frozen while the discriminator trains and rewards are computed, so the expert's
+frames are mapped to states the imitator's policy can be compared with.
+Targets are standardized with the running statistics of the imitator's states, so every state
+dimension weighs the same in the loss whatever its units.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from .config import ObserverConfig
+from .losses import observer_loss
+from .networks import CNNRegressor, frames_to_tensor
+from .normalization import RunningMeanStd
+
+
+def random_shift(x: torch.Tensor, pad: int, generator: torch.Generator | None = None) -> torch.Tensor:
+    """RAD/DrQ augmentation: pad by replicating borders, then crop back at a random offset per sample."""
+    if pad <= 0:
+        return x
+    b, _, h, w = x.shape
+    padded = F.pad(x, (pad, pad, pad, pad), mode="replicate")
+    dx = torch.randint(0, 2 * pad + 1, (b,), generator=generator)
+    dy = torch.randint(0, 2 * pad + 1, (b,), generator=generator)
+    rows = (dy[:, None] + torch.arange(h)[None, :]).to(x.device)  # [B, H]
+    cols = (dx[:, None] + torch.arange(w)[None, :]).to(x.device)  # [B, W]
+    batch = torch.arange(b, device=x.device)[:, None, None]
+    out = padded.permute(0, 2, 3, 1)[batch, rows[:, :, None], cols[:, None, :]]  # [B, H, W, C]
+    return out.permute(0, 3, 1, 2).contiguous(memory_format=torch.channels_last)
+
+
+class StateObserver:
+    """Frames -> states, trained by MSE on normalized targets."""
+
+    def __init__(self, in_channels: int, height: int, width: int, state_dim: int, cfg: ObserverConfig,
+                 device: torch.device | str = "cpu"):
+        self.cfg = cfg
+        self.device = torch.device(device)
+        self.net = CNNRegressor(in_channels, height, width, state_dim).to(self.device)
+        self.optimizer = torch.optim.Adam(self.net.parameters(), lr=cfg.learning_rate)
+        self.target_rms = RunningMeanStd((state_dim,))
+        self.updates = 0
+
+    def observe_states(self, states: np.ndarray) -> None:
+        """Fold new imitator states into the target statistics (done before training on them)."""
+        self.target_rms.update(states)
+
+    def train_step(self, frames: np.ndarray, states: np.ndarray, generator: torch.Generator | None = None) -> float:
+        """One gradient step on a minibatch: frames uint8 [B, H, W, C], true states [B, state_dim]."""
+        self.net.train()
+        x = random_shift(frames_to_tensor(frames, self.device), self.cfg.augment_shift, generator)
+        target = torch.as_tensor(self.target_rms.normalize(states), dtype=torch.float32, device=self.device)
+        loss = observer_loss(self.net(x), target)
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        if not torch.isfinite(loss):
+            raise FloatingPointError("state observer loss is not finite")
+        self.optimizer.step()
+        self.updates += 1
+        return loss.item()
+
+    @torch.no_grad()
+    def predict(self, frames: np.ndarray, chunk: int = 1024) -> np.ndarray:
+        """Predicted states (in the env's units) for frames uint8 [B, H, W, C]; the network is not changed."""
+        self.net.eval()
+        outs = [self.net(frames_to_tensor(frames[i : i + chunk], self.device)).cpu().numpy()
+                for i in range(0, len(frames), chunk)]
+        z = np.concatenate(outs) if outs else np.zeros((0, self.target_rms.mean.shape[0]))
+        return self.target_rms.denormalize(z)
+
+    def state_dict(self) -> dict:
+        return {"network": self.net.state_dict(), "optimizer": self.optimizer.state_dict(),
+                "target_rms": self.target_rms.state_dict(), "updates": self.updates}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.net.load_state_dict(state["network"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.target_rms.load_state_dict(state["target_rms"])
+        self.updates = int(state["updates"])
+
+
+def mean_l2_error(predicted: np.ndarray, true: np.ndarray) -> float:
+    """Average L2 norm of the state prediction error (the paper's observer analysis, Fig. 5)."""
+    return float(np.linalg.norm(np.asarray(predicted) - np.asarray(true), axis=1).mean())

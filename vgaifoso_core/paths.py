@@ -1,0 +1,31 @@
+"""Where shipped experts and cached data live, and safe joining of user-given names under a folder."""
+
+from __future__ import annotations
+
+import os
+import re
+from pathlib import Path
+
+REPO_ROOT = Path(__file__).resolve().parent.parent
+
+
+def experts_dir() -> Path:
+    """Shipped experts: `experts/<ENV>/` of the checkout, or $VGAIFOSO_EXPERTS."""
+    return Path(os.environ.get("VGAIFOSO_EXPERTS", REPO_ROOT / "experts"))
+
+
+def cache_dir() -> Path:
+    """Recorded default demos and measured random returns: $VGAIFOSO_CACHE or ~/.cache/vgaifoso."""
+    path = Path(os.environ.get("VGAIFOSO_CACHE", Path.home() / ".cache" / "vgaifoso"))
+    path.mkdir(parents=True, exist_ok=True)
+    return path
+
+
+_SAFE_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$")
+
+
+def safe_name(name: str, what: str = "name") -> str:
+    """A single path component made of [A-Za-z0-9._-], so it cannot escape the folder it is joined to."""
+    if not _SAFE_NAME.match(name) or ".." in name:
+        raise ValueError(f"{what} {name!r} is not allowed: use letters, digits, '.', '_' or '-' (no '/', no '..')")
+    return name

@@ -1,0 +1,43 @@
+"""The in-process store of the imitator's paired (state, frame) records.
+
+Every frame the imitator renders is stored once beside the true state it shows; the observer samples
+(stack, state) pairs from it, and the discriminators rebuild transitions from frame indices.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .frames import FrameStore
+
+
+class PairedReplay:
+    """A FIFO of (frame, state) pairs addressed by global frame index."""
+
+    def __init__(self, capacity: int, frame_shape: tuple[int, int, int], state_dim: int):
+        self.frames = FrameStore(capacity, frame_shape)
+        self._states = np.zeros((capacity, state_dim), dtype=np.float64)
+
+    def __len__(self) -> int:
+        return len(self.frames)
+
+    @property
+    def capacity(self) -> int:
+        return self.frames.capacity
+
+    def add(self, frame: np.ndarray, state: np.ndarray, episode_start: int | None = None) -> int:
+        idx = self.frames.add(frame, episode_start)
+        self._states[idx % self.capacity] = state
+        return idx
+
+    def states(self, indices: np.ndarray) -> np.ndarray:
+        indices = np.asarray(indices, dtype=np.int64)
+        self.frames._check(indices)
+        return self._states[indices % self.capacity]
+
+    def stacks(self, indices: np.ndarray, stack: int) -> np.ndarray:
+        return self.frames.stacks(indices, stack)
+
+    def sample_indices(self, batch_size: int, rng: np.random.Generator) -> np.ndarray:
+        """Uniform over the frames held."""
+        return rng.integers(self.frames.oldest, self.frames.newest + 1, size=batch_size)

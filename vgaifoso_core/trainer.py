@@ -1,0 +1,231 @@
+"""The serial imitation trainer: Algorithm 1 of the paper, one process, read top to bottom.
+
+Per iteration: collect a batch with the current policy (states and, for visual algorithms, frames);
+let the reward model learn (observer, then the discriminator with the observer frozen); reward the
+batch; update the policy with PPO; evaluate on the true reward; log and checkpoint.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from . import config as config_mod
+from .checkpoint import load_checkpoint, save_checkpoint
+from .config import TrainConfig
+from .demos import DemoVideo, ExpertStates
+from .envs import PairedEnv
+from .evaluation import random_return, run_episodes
+from .imitation import make_reward_model
+from .ppo import Policy, PPOLearner
+from .replay import PairedReplay
+from .returns import normalized_return
+from .rollout import RolloutCollector
+from .seeding import resolve_device, seed_everything
+
+CHECKPOINT_FILE = "checkpoint.pt"
+POLICY_FILE = "policy.pt"
+METRICS_FILE = "metrics.jsonl"
+CONFIG_FILE = "config.toml"
+SUMMARY_FILE = "summary.json"
+
+
+@dataclass(frozen=True)
+class RunInfo:
+    """What a run folder needs beyond its config to evaluate a policy: the normalization's two ends."""
+
+    demonstrator_return: float
+    random_return: float
+
+
+def _fmt_duration(seconds: float) -> str:
+    seconds = int(max(0, seconds))
+    return f"{seconds // 60}m{seconds % 60:02d}s"
+
+
+class ImitationTrainer:
+    """Runs one imitation run into `out_dir`; `run()` returns the summary it also writes."""
+
+    def __init__(self, cfg: TrainConfig, demo: DemoVideo, expert_states: ExpertStates | None, out_dir: Path,
+                 log: Callable[[str], None] | None = None):
+        self.cfg = cfg
+        self.out_dir = Path(out_dir)
+        self.log = log or (lambda line: print(line, file=sys.stderr, flush=True))
+        seed_everything(cfg.seed, cfg.torch_threads)
+        self.device = resolve_device(cfg.device)
+        self.demo = demo.first(cfg.num_demos)
+        self.expert_states = expert_states.first(cfg.num_demos) if expert_states is not None else None
+        self.info = RunInfo(self.demo.mean_return, random_return(cfg.env))
+
+        envs = [PairedEnv(cfg.env, seed=cfg.seed + i, render=cfg.is_visual) for i in range(cfg.env.num_envs)]
+        state_dim, action_dim = envs[0].state_dim, envs[0].action_dim
+        self.replay = None
+        if cfg.is_visual:
+            # Each step adds at most two frames (its own and a reset's): twice a batch always fits.
+            capacity = max(cfg.observer.fifo_capacity, 2 * cfg.batch_steps + cfg.env.num_envs)
+            self.replay = PairedReplay(capacity, envs[0].frame_shape, state_dim)
+        self.collector = RolloutCollector(envs, self.replay, seed=cfg.seed)
+        self.learner = PPOLearner(state_dim, action_dim, cfg.ppo, cfg.env.num_envs, self.device)
+        # Acting happens on the CPU beside the envs; the learner's weights are copied over after each update.
+        self.acting = self.learner.policy if self.device.type == "cpu" else Policy(state_dim, action_dim, cfg.ppo)
+        self.rng = np.random.default_rng(cfg.seed)
+        self.generator = torch.Generator().manual_seed(cfg.seed)
+        self.reward_model = make_reward_model(cfg, state_dim, self.demo, self.replay, self.expert_states, self.device, self.rng)
+        self.iteration = 0
+        self.best_normalized = -math.inf
+        self.last_eval: dict[str, float] = {}
+        self.start_time = time.time()
+        self.elapsed_before = 0.0
+
+    # -- one iteration ---------------------------------------------------------------------------
+
+    def _iteration(self) -> dict[str, float]:
+        cfg = self.cfg
+        t0 = time.perf_counter()
+        rollout = self.collector.collect(self.acting, cfg.ppo.rollout_steps, self.generator)
+        t1 = time.perf_counter()
+        metrics = dict(self.reward_model.update(rollout.transitions, self.rng, self.generator))
+        t2 = time.perf_counter()
+        rewards = np.asarray(self.reward_model.rewards(rollout.transitions), dtype=np.float64)
+        rewards = rewards.reshape(cfg.ppo.rollout_steps, cfg.env.num_envs)
+        t3 = time.perf_counter()
+        if self.iteration >= cfg.discriminator.warmup_iterations:
+            progress = self.iteration / cfg.num_iterations
+            metrics.update({f"ppo_{k}": v for k, v in self.learner.update(rollout.batch, rewards, progress, self.generator).items()})
+            if self.acting is not self.learner.policy:
+                self.acting.load_weights(self.learner.policy.weights())
+        t4 = time.perf_counter()
+        self.iteration += 1
+        metrics.update({
+            "iteration": self.iteration,
+            "env_steps": self.collector.total_steps,
+            "frames_rendered": rollout.frames_rendered,
+            "imitation_reward_mean": float(rewards.mean()),
+            "time_rollout_s": t1 - t0, "time_reward_model_update_s": t2 - t1,
+            "time_reward_s": t3 - t2, "time_ppo_s": t4 - t3,
+        })
+        if rollout.finished_episodes:
+            # Monitoring only: the true return of the training episodes; no learner reads it.
+            metrics["train_episode_true_return"] = float(np.mean([r for r, _ in rollout.finished_episodes]))
+            metrics["train_episode_length"] = float(np.mean([n for _, n in rollout.finished_episodes]))
+        if self.iteration % cfg.eval_every == 0 or self.iteration == cfg.num_iterations:
+            t5 = time.perf_counter()
+            metrics.update(self.evaluate(cfg.eval_episodes, seed=100_000 + self.iteration))
+            metrics["time_eval_s"] = time.perf_counter() - t5
+        return metrics
+
+    def evaluate(self, episodes: int, seed: int) -> dict[str, float]:
+        result = run_episodes(self.acting.deterministic_action, self.cfg.env, episodes, seed)
+        norm = normalized_return(result.mean_return, self.info.random_return, self.info.demonstrator_return)
+        self.last_eval = {"eval_mean_return": result.mean_return, "eval_std_return": result.std_return,
+                          "normalized_return": norm}
+        return dict(self.last_eval)
+
+    # -- the loop --------------------------------------------------------------------------------
+
+    def run(self) -> dict:
+        cfg = self.cfg
+        self.out_dir.mkdir(parents=True, exist_ok=True)
+        (self.out_dir / CONFIG_FILE).write_text(config_mod.to_toml(cfg))
+        self.log(f"{cfg.algo} on {cfg.env.id}: {cfg.num_iterations} iterations of {cfg.batch_steps} steps, "
+                 f"{self.demo.num_episodes} demos (return {self.info.demonstrator_return:.1f}, random "
+                 f"{self.info.random_return:.1f}), device {self.device}, out {self.out_dir}")
+        stopped_early = False
+        with open(self.out_dir / METRICS_FILE, "a") as metrics_file:
+            while self.iteration < cfg.num_iterations:
+                metrics = self._iteration()
+                metrics["wall_time_s"] = self.elapsed_before + time.time() - self.start_time
+                metrics_file.write(json.dumps(metrics) + "\n")
+                metrics_file.flush()
+                self._progress(metrics)
+                if self.iteration % cfg.checkpoint_every == 0:
+                    self.save()
+                norm = metrics.get("normalized_return")
+                if norm is not None:
+                    self.best_normalized = max(self.best_normalized, norm)
+                    if cfg.stop_at_normalized_return > 0 and norm >= cfg.stop_at_normalized_return:
+                        self.log(f"reached normalized return {norm:.3f} >= {cfg.stop_at_normalized_return}: stopping")
+                        stopped_early = True
+                        break
+        self.save()
+        summary = {
+            "algo": cfg.algo, "env": cfg.env.id, "seed": cfg.seed, "env_steps": self.collector.total_steps,
+            "iterations": self.iteration, "stopped_early": stopped_early,
+            "wall_time_s": self.elapsed_before + time.time() - self.start_time,
+            "demonstrator_return": self.info.demonstrator_return, "random_return": self.info.random_return,
+            "num_demos": self.demo.num_episodes, **self.last_eval,
+        }
+        (self.out_dir / SUMMARY_FILE).write_text(json.dumps(summary, indent=2) + "\n")
+        self.collector.close()
+        return summary
+
+    def _progress(self, m: dict[str, float]) -> None:
+        cfg = self.cfg
+        elapsed = self.elapsed_before + time.time() - self.start_time
+        rate = m["env_steps"] / max(elapsed, 1e-9)
+        eta = (cfg.num_iterations * cfg.batch_steps - m["env_steps"]) / max(rate, 1e-9)
+        parts = [f"it {self.iteration}/{cfg.num_iterations}", f"steps {m['env_steps']}"]
+        if "normalized_return" in m:
+            parts.append(f"norm {m['normalized_return']:.3f} (return {m['eval_mean_return']:.1f})")
+        if "discriminator_accuracy" in m:
+            parts.append(f"D acc {m['discriminator_accuracy']:.2f}")
+        if "observer_l2_error_expert" in m:
+            parts.append(f"obs L2 expert {m['observer_l2_error_expert']:.3f}")
+        parts += [f"{rate:.0f} steps/s", f"elapsed {_fmt_duration(elapsed)}", f"eta {_fmt_duration(eta)}"]
+        self.log(" | ".join(parts))
+
+    # -- checkpoints -----------------------------------------------------------------------------
+
+    def save(self) -> None:
+        """Full state for resuming, and the policy alone (small) for evaluation."""
+        save_checkpoint(self.out_dir / CHECKPOINT_FILE, {
+            "config": config_mod.to_dict(self.cfg),
+            "iteration": self.iteration,
+            "env_steps": self.collector.total_steps,
+            "wall_time_s": self.elapsed_before + time.time() - self.start_time,
+            "learner": self.learner.state_dict(),
+            "reward_model": self.reward_model.state_dict(),
+            "numpy_rng": self.rng.bit_generator.state,
+            "torch_generator": self.generator.get_state(),
+            "run_info": {"demonstrator_return": self.info.demonstrator_return, "random_return": self.info.random_return},
+        })
+        save_policy(self.out_dir / POLICY_FILE, self.learner.policy, self.cfg, self.info, self.collector.total_steps)
+
+    def restore(self, tree: dict) -> None:
+        self.iteration = int(tree["iteration"])
+        self.collector.total_steps = int(tree["env_steps"])
+        self.elapsed_before = float(tree["wall_time_s"])
+        self.learner.load_state_dict(tree["learner"])
+        if self.acting is not self.learner.policy:
+            self.acting.load_weights(self.learner.policy.weights())
+        self.reward_model.load_state_dict(tree["reward_model"])
+        self.rng.bit_generator.state = tree["numpy_rng"]
+        self.generator.set_state(tree["torch_generator"])
+
+
+def save_policy(path: Path, policy: Policy, cfg: TrainConfig, info: RunInfo, env_steps: int) -> None:
+    save_checkpoint(path, {
+        "network": policy.net.state_dict(), "obs_rms": policy.obs_rms.state_dict(), "version": policy.version,
+        "state_dim": policy.obs_rms.mean.shape[0], "action_dim": policy.net.actor_log_std.shape[0],
+        "config": config_mod.to_dict(cfg), "env_steps": env_steps,
+        "demonstrator_return": info.demonstrator_return, "random_return": info.random_return,
+    })
+
+
+def load_run_policy(run_dir: Path) -> tuple[Policy, TrainConfig, dict]:
+    """The latest policy of a run folder, its config and the saved fields (env steps, normalization)."""
+    tree = load_checkpoint(Path(run_dir) / POLICY_FILE)
+    cfg = config_mod.from_dict(tree["config"])
+    policy = Policy(int(tree["state_dim"]), int(tree["action_dim"]), cfg.ppo)
+    policy.net.load_state_dict(tree["network"])
+    policy.obs_rms.load_state_dict(tree["obs_rms"])
+    policy.version = int(tree["version"])
+    return policy, cfg, tree
