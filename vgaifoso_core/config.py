@@ -169,6 +169,69 @@ class TCNConfig:
 
 
 @dataclass(frozen=True)
+class SACConfig:
+    """Soft Actor-Critic with automatic temperature (Haarnoja et al. 2018), for experts on the true reward."""
+
+    # Replay buffer capacity in transitions (the oldest are overwritten once it is full).
+    buffer_size: int = 1_000_000
+    # Env steps of uniform random actions before the policy acts; gradient updates start after them.
+    learning_starts: int = 5_000
+    # Transitions per gradient update.
+    batch_size: int = 256
+    # Env steps between rounds of gradient updates.
+    update_every: int = 1
+    # Gradient updates per round (updates per env step = gradient_steps / update_every).
+    gradient_steps: int = 1
+    # Critic updates per actor and temperature update (1: update the actor every time).
+    actor_update_every: int = 1
+    # Discount factor.
+    gamma: float = 0.99
+    # Polyak coefficient of the target critics: target <- (1 - tau) * target + tau * critic.
+    tau: float = 0.005
+    # Adam learning rate of the actor.
+    actor_learning_rate: float = 3e-4
+    # Adam learning rate of the twin critics.
+    critic_learning_rate: float = 3e-4
+    # Adam learning rate of log(alpha).
+    alpha_learning_rate: float = 3e-4
+    # Temperature alpha at the start.
+    initial_alpha: float = 1.0
+    # Entropy the temperature steers towards, in nats of the squashed action; None: -action_dim.
+    target_entropy: float | None = None
+    # Hidden layer widths of the actor and of each critic (ReLU MLPs).
+    hidden_sizes: tuple[int, ...] = (256, 256)
+    # The actor's log standard deviation is clamped to [log_std_min, log_std_max].
+    log_std_min: float = -20.0
+    # Upper clamp of the actor's log standard deviation.
+    log_std_max: float = 2.0
+    # Evaluate the deterministic policy every this many env steps (and at the end).
+    eval_every_steps: int = 10_000
+
+    def __post_init__(self) -> None:
+        checks = [
+            (self.buffer_size >= self.batch_size, "sac.buffer_size", "must hold at least one batch"),
+            (self.learning_starts >= self.batch_size, "sac.learning_starts", "must be at least sac.batch_size"),
+            (self.batch_size >= 1, "sac.batch_size", "must be positive"),
+            (self.update_every >= 1, "sac.update_every", "must be positive"),
+            (self.gradient_steps >= 1, "sac.gradient_steps", "must be positive"),
+            (self.actor_update_every >= 1, "sac.actor_update_every", "must be positive"),
+            (0.0 < self.gamma <= 1.0, "sac.gamma", "must be in (0, 1]"),
+            (0.0 < self.tau <= 1.0, "sac.tau", "must be in (0, 1]"),
+            (self.actor_learning_rate > 0, "sac.actor_learning_rate", "must be positive"),
+            (self.critic_learning_rate > 0, "sac.critic_learning_rate", "must be positive"),
+            (self.alpha_learning_rate > 0, "sac.alpha_learning_rate", "must be positive"),
+            (self.initial_alpha > 0, "sac.initial_alpha", "must be positive"),
+            (len(self.hidden_sizes) >= 1 and min(self.hidden_sizes) >= 1, "sac.hidden_sizes",
+             "must list at least one positive width"),
+            (self.log_std_min < self.log_std_max, "sac.log_std_min", "must be below sac.log_std_max"),
+            (self.eval_every_steps >= 1, "sac.eval_every_steps", "must be positive"),
+        ]
+        for ok, key, why in checks:
+            if not ok:
+                raise ConfigError(f"config key '{key}' {why}")
+
+
+@dataclass(frozen=True)
 class TrainConfig:
     """A whole run: which algorithm, on what, for how long, and the sections above."""
 
@@ -192,11 +255,15 @@ class TrainConfig:
     device: str = "auto"
     # Torch threads per process: 1, since parallelism across processes beats it on small CPUs.
     torch_threads: int = 1
+    # Algorithm of `vgaifoso expert train`: "ppo" (section ppo) or "sac" (section sac).
+    expert_algo: str = "ppo"
     env: EnvConfig = field(default_factory=EnvConfig)
     ppo: PPOConfig = field(default_factory=PPOConfig)
     observer: ObserverConfig = field(default_factory=ObserverConfig)
     discriminator: DiscriminatorConfig = field(default_factory=DiscriminatorConfig)
     tcn: TCNConfig = field(default_factory=TCNConfig)
+    # Soft Actor-Critic settings, used when expert_algo is "sac".
+    sac: SACConfig = field(default_factory=SACConfig)
 
     def __post_init__(self) -> None:
         validate(self)
@@ -232,6 +299,7 @@ def validate(cfg: TrainConfig) -> None:
         (cfg.checkpoint_every > 0, "checkpoint_every", "must be positive"),
         (cfg.device in ("auto", "cpu", "cuda"), "device", "must be auto, cpu or cuda"),
         (cfg.torch_threads > 0, "torch_threads", "must be positive"),
+        (cfg.expert_algo in ("ppo", "sac"), "expert_algo", "must be ppo or sac"),
         (cfg.env.frame_height >= 16 and cfg.env.frame_width >= 16, "env.frame_height/frame_width",
          "must be at least 16 pixels"),
         (cfg.env.frame_stack >= 1, "env.frame_stack", "must be at least 1"),

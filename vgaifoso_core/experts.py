@@ -1,7 +1,9 @@
-"""Demonstrators: PPO on the true reward, saved as small pickle-free files, and their demo recordings.
+"""Demonstrators: PPO or SAC on the true reward, saved as small pickle-free files, and their demo recordings.
 
-An expert folder `experts/<ENV>/` holds `policy.pt` (tensors only: network and observation
-statistics) and `expert.json` (env id, training config, steps, seed, wall time, measured return).
+An expert folder `experts/<ENV>/` holds `policy.pt` (tensors only: the algorithm's name, the network
+and, for PPO, the observation statistics) and `expert.json` (env id, algorithm, training config,
+steps, seed, wall time, measured return). A `policy.pt` without an algorithm entry is PPO's (files
+written before SAC existed).
 """
 
 from __future__ import annotations
@@ -25,16 +27,21 @@ from .evaluation import EvalResult, random_return, run_episodes
 from .paths import experts_dir, safe_name
 from .ppo import Policy, PPOLearner
 from .rollout import RolloutCollector
+from .sac import ReplayBuffer, SACActor, SACLearner
 from .seeding import seed_everything
 
 POLICY_FILE = "policy.pt"
 META_FILE = "expert.json"
 EXPERT_CONFIG_KEYS = ("seed", "total_steps", "eval_every", "eval_episodes", "torch_threads", "env", "ppo")
+SAC_EXPERT_CONFIG_KEYS = ("seed", "total_steps", "eval_episodes", "torch_threads", "expert_algo", "env", "sac")
+
+ExpertPolicy = Policy | SACActor
+"""Anything with `deterministic_action(state) -> action` in the env's bounds that `save_expert` can write."""
 
 
 @dataclass
 class Expert:
-    policy: Policy
+    policy: ExpertPolicy
     meta: dict
 
     @property
@@ -49,13 +56,17 @@ def expert_path(env_id: str, root: Path | None = None) -> Path:
     return (root or experts_dir()) / safe_name(env_id, "env id")
 
 
-def save_expert(folder: Path, policy: Policy, meta: dict) -> None:
+def save_expert(folder: Path, policy: ExpertPolicy, meta: dict) -> None:
     folder.mkdir(parents=True, exist_ok=True)
-    save_checkpoint(folder / POLICY_FILE, {
-        "network": policy.net.state_dict(), "obs_rms": policy.obs_rms.state_dict(),
-        "state_dim": policy.obs_rms.mean.shape[0], "action_dim": policy.net.actor_log_std.shape[0],
-        "hidden_sizes": list(policy.cfg.hidden_sizes),
-    })
+    if isinstance(policy, SACActor):
+        tree = policy.to_tree()
+    else:
+        tree = {
+            "algorithm": "ppo", "network": policy.net.state_dict(), "obs_rms": policy.obs_rms.state_dict(),
+            "state_dim": policy.obs_rms.mean.shape[0], "action_dim": policy.net.actor_log_std.shape[0],
+            "hidden_sizes": list(policy.cfg.hidden_sizes),
+        }
+    save_checkpoint(folder / POLICY_FILE, tree)
     tmp = folder / (META_FILE + ".tmp")
     tmp.write_text(json.dumps(meta, indent=2, sort_keys=True) + "\n")
     tmp.replace(folder / META_FILE)
@@ -71,6 +82,11 @@ def load_expert(env_id: str, root: Path | None = None) -> Expert:
         )
     meta = json.loads((folder / META_FILE).read_text())
     tree = load_checkpoint(folder / POLICY_FILE)
+    algorithm = tree.get("algorithm", "ppo")
+    if algorithm == "sac":
+        return Expert(SACActor.from_tree(tree), meta)
+    if algorithm != "ppo":
+        raise ValueError(f"{folder / POLICY_FILE} was written by an unknown algorithm '{algorithm}' (expected ppo or sac)")
     cfg = config_mod.PPOConfig(hidden_sizes=tuple(tree["hidden_sizes"]))
     policy = Policy(int(tree["state_dim"]), int(tree["action_dim"]), cfg)
     policy.net.load_state_dict(tree["network"])
@@ -83,7 +99,10 @@ def evaluate_expert(expert: Expert, episodes: int, seed: int = 1000) -> EvalResu
 
 
 def train_expert(cfg: TrainConfig, out: Path, log: Callable[[str], None] = print) -> dict:
-    """PPO on the env's true reward; keeps the policy with the best deterministic evaluation."""
+    """PPO or SAC (cfg.expert_algo) on the env's true reward; keeps the policy with the best
+    deterministic evaluation, saves it to `out` and returns its metadata."""
+    if cfg.expert_algo == "sac":
+        return _train_sac_expert(cfg, out, log)
     seed_everything(cfg.seed, cfg.torch_threads)
     envs = [PairedEnv(cfg.env, seed=cfg.seed + i, render=False) for i in range(cfg.env.num_envs)]
     collector = RolloutCollector(envs, replay=None, seed=cfg.seed)
@@ -115,6 +134,67 @@ def train_expert(cfg: TrainConfig, out: Path, log: Callable[[str], None] = print
         "config": {k: v for k, v in config_mod.to_dict(cfg).items() if k in EXPERT_CONFIG_KEYS},
     }
     save_expert(out, policy, meta)
+    return meta
+
+
+def _train_sac_expert(cfg: TrainConfig, out: Path, log: Callable[[str], None]) -> dict:
+    """SAC on one env: uniform random actions for cfg.sac.learning_starts steps, then the policy's
+    samples with cfg.sac.gradient_steps updates every cfg.sac.update_every steps; the deterministic
+    policy is evaluated every cfg.sac.eval_every_steps steps and the best one is kept."""
+    sac = cfg.sac
+    seed_everything(cfg.seed, cfg.torch_threads)
+    env = PairedEnv(cfg.env, seed=cfg.seed, render=False)
+    learner = SACLearner(env.state_dim, env.action_dim, env.action_low, env.action_high, sac, seed=cfg.seed)
+    buffer = ReplayBuffer(min(sac.buffer_size, cfg.total_steps), env.state_dim, env.action_dim)
+    rng = np.random.default_rng(cfg.seed)
+    start = time.time()
+    best = (-np.inf, None, 0)
+    recent: list[float] = []
+    metrics: dict[str, float] = {}
+    state, _ = env.reset(seed=cfg.seed)
+    episode_return = 0.0
+    last_log = (start, 0)
+    for step in range(1, cfg.total_steps + 1):
+        if step <= sac.learning_starts:
+            unit_action = rng.uniform(-1.0, 1.0, env.action_dim)
+        else:
+            unit_action = learner.explore(state)
+        result = env.step(learner.actor.to_env(unit_action))
+        buffer.add(state, unit_action, result.reward, result.state, result.terminated)
+        episode_return += result.reward
+        state = result.state
+        if result.done:
+            recent = (recent + [episode_return])[-20:]
+            state, _ = env.reset()
+            episode_return = 0.0
+        if step >= sac.learning_starts and step % sac.update_every == 0:
+            for _ in range(sac.gradient_steps):
+                metrics = learner.update(buffer.sample(sac.batch_size, rng))
+        if step % sac.eval_every_steps == 0 or step == cfg.total_steps:
+            evaluation = run_episodes(learner.actor.deterministic_action, cfg.env, cfg.eval_episodes, seed=10_000 + step)
+            if evaluation.mean_return >= best[0]:
+                best = (evaluation.mean_return, learner.actor_weights(), step)
+            now = time.time()
+            rate = (step - last_log[1]) / max(now - last_log[0], 1e-9)
+            last_log = (now, step)
+            log(f"expert {cfg.env.id} sac steps {step}/{cfg.total_steps} "
+                f"train-return {np.mean(recent) if recent else float('nan'):.1f} eval {evaluation.mean_return:.1f} "
+                f"best {best[0]:.1f} alpha {metrics.get('alpha', learner.alpha):.4f} "
+                f"entropy {metrics.get('entropy', float('nan')):.2f} q {metrics.get('q_mean', float('nan')):.1f} "
+                f"{rate:.0f} steps/s {now - start:.0f}s")
+    env.close()
+    actor = SACActor(env.state_dim, env.action_dim, env.action_low, env.action_high, sac.hidden_sizes,
+                     sac.log_std_min, sac.log_std_max)
+    actor.load_state_dict(best[1])
+    final = run_episodes(actor.deterministic_action, cfg.env, 10, seed=1000)
+    meta = {
+        "env": cfg.env.id, "algorithm": "sac", "training_steps": cfg.total_steps,
+        "best_checkpoint_steps": best[2], "seed": cfg.seed, "wall_time_s": round(time.time() - start, 1),
+        "mean_return": final.mean_return, "std_return": final.std_return, "eval_episodes": 10,
+        "random_return": random_return(cfg.env), "gymnasium": gymnasium.__version__,
+        "config": {k: v for k, v in config_mod.to_dict(cfg).items() if k in SAC_EXPERT_CONFIG_KEYS},
+    }
+    save_expert(out, actor, meta)
     return meta
 
 

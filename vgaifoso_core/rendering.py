@@ -2,14 +2,19 @@
 
 Rendering is the platform's bottleneck on CPU (DESIGN.md section 3): the default scene spends its
 time on a large shadow map, a reflective floor and multisampling, not on pixels. `FastRenderer`
-turns those off (about 15x faster for Hopper at 64x64) and keeps its GL state to itself:
+turns those off (about 20x faster than Gymnasium's rendering for Hopper at 64x64) and keeps its
+GL state to itself. It is built from the same parts as `mujoco.Renderer` (a GL context, an
+`MjrContext`, a scene) rather than on it, because `mujoco.Renderer` leaves its context current
+after every call: a Gymnasium viewer collected later then frees its GL objects in our context,
+deleting our framebuffer (garbage frames; reproduced in tests/test_rendering.py). So:
 
-- it owns one GL context and makes it current only for the duration of each call, restoring what
-  was current before. Two renderers in one process therefore never draw with each other's
-  context, and a foreign renderer collected later (a Gymnasium viewer that was never closed)
-  frees its GL objects in whatever context is current, which is then not ours.
-- `close()` frees its GL objects inside its own context; do call it (or use `with`) rather than
-  leaving that to the garbage collector.
+- each renderer owns one GL context and makes it current only for the duration of a call,
+  restoring what was current before; several renderers in one process never draw with each
+  other's context, and stray frees from other code never land in ours;
+- every frame is read into a fresh zeroed buffer and the GL error flag is checked, so a renderer
+  whose GL objects were lost raises instead of returning a stale or black frame;
+- `close()` frees its GL objects inside its own context; call it (or use `with`) rather than
+  leave it to the garbage collector.
 
 The camera is a `CameraConfig` resolved by `camera_preset` (one preset per paper env, that keeps
 the robot in view and large at 64x64) and merged with the user's fields by `merge_camera`.
@@ -28,29 +33,6 @@ import numpy as np
 from mujoco import gl_context
 
 from vgaifoso_core.config import CameraConfig
-
-_GLContext = getattr(gl_context, "GLContext", None)
-
-
-def _owned_context_class() -> type | None:
-    """GLContext without its own finalizer: only `FastRenderer.close` may free it.
-
-    Should the garbage collector finalize the context first (objects in a cycle), the GL objects
-    would then be freed with no context of ours current, i.e. in someone else's.
-    """
-    if not isinstance(_GLContext, type):
-        return None
-    return type("_OwnedGLContext", (_GLContext,), {"__del__": lambda self: None})
-
-
-_OwnedGLContext = _owned_context_class()
-
-def _gl_error() -> int:
-    """The current context's pending OpenGL error (0 if none); MuJoCo's calls never report theirs."""
-    from OpenGL import GL  # PyOpenGL comes with MuJoCo's EGL and OSMesa backends
-
-    return int(GL.glGetError())
-
 
 CAMERA_MODES = ("free", "track")
 """`CameraConfig.mode` values: fixed in the world, or following `track_body`."""
@@ -248,6 +230,29 @@ def _from_gymnasium_config(config: dict[str, Any] | None, model: mujoco.MjModel)
 # ----------------------------------------------------------------------------------------------
 # The renderer
 
+_GLContext = getattr(gl_context, "GLContext", None)
+
+
+def _owned_context_class() -> type | None:
+    """The backend's GLContext without its own finalizer: only `FastRenderer.close` frees it.
+
+    Should the garbage collector finalize the context before the renderer (objects in a cycle),
+    the GL objects would be freed with no context of ours current, i.e. in someone else's.
+    """
+    if not isinstance(_GLContext, type):
+        return None
+    return type("_OwnedGLContext", (_GLContext,), {"__del__": lambda self: None})
+
+
+_OwnedGLContext = _owned_context_class()
+
+
+def _gl_error() -> int:
+    """The current context's pending OpenGL error (0 if none); MuJoCo's calls do not report theirs."""
+    from OpenGL import GL  # PyOpenGL: a dependency of MuJoCo's EGL and OSMesa backends
+
+    return int(GL.glGetError())
+
 
 class FastRenderer:
     """Renders [H, W, 3] uint8 frames of one model from one camera, with the fast scene.
@@ -310,13 +315,11 @@ class FastRenderer:
         )
         # A zeroed buffer each call: a failed read must not return the previous frame.
         pixels = np.zeros((self.height, self.width, 3), dtype=np.uint8)
-        self._gl.make_current()
-        if True:
+        with self._gl.as_current():
             mujoco.mjr_render(self._rect, self._scene, self._con)
-            pixels = self.__dict__.setdefault("_stale", pixels)
             mujoco.mjr_readPixels(pixels, None, self._rect, self._con)
             error = _gl_error()
-        if False:
+        if error:
             raise RuntimeError(
                 f"OpenGL error 0x{error:x} while rendering: this renderer's GL objects are gone (freed from "
                 "another context?); make a new FastRenderer"

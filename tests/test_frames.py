@@ -1,0 +1,54 @@
+"""Frames stored once; stacks rebuilt with padding at episode start and never across episodes."""
+
+import numpy as np
+import pytest
+
+from vgaifoso_core.frames import FrameStore, stack_indices, stacks_to_channels
+from vgaifoso_core.replay import PairedReplay
+
+
+def frame(v):
+    return np.full((4, 4, 3), v, dtype=np.uint8)
+
+
+def test_stack_indices_pad_at_episode_start():
+    idx = stack_indices(np.array([10, 11, 12, 13]), np.array([10, 10, 10, 10]), 3)
+    assert idx.tolist() == [[10, 10, 10], [10, 10, 11], [10, 11, 12], [11, 12, 13]]
+
+
+def test_store_rebuilds_stacks_within_episodes():
+    store = FrameStore(100, (4, 4, 3))
+    a0 = store.add(frame(1))
+    store.add(frame(2), a0)
+    b0 = store.add(frame(3))  # a new episode starts
+    store.add(frame(4), b0)
+    stacks = store.stacks(np.array([1, 2, 3]), 3)
+    assert stacks[:, :, 0, 0, 0].tolist() == [[1, 1, 2], [3, 3, 3], [3, 3, 4]]
+
+
+def test_ring_buffer_overwrites_oldest_and_refuses_evicted_indices():
+    store = FrameStore(3, (4, 4, 3))
+    start = store.add(frame(0))
+    for v in range(1, 5):
+        store.add(frame(v), start)
+    assert len(store) == 3 and store.oldest == 2 and store.newest == 4
+    # the episode started at index 0, now evicted: stacks pad from the oldest frame held
+    assert store.stacks(np.array([2, 4]), 3)[:, :, 0, 0, 0].tolist() == [[2, 2, 2], [2, 3, 4]]
+    with pytest.raises(IndexError):
+        store.frames(np.array([1]))
+
+
+def test_stacks_to_channels_orders_oldest_first():
+    s = np.stack([frame(1), frame(2), frame(3)])[None]  # [1, 3, 4, 4, 3]
+    ch = stacks_to_channels(s)
+    assert ch.shape == (1, 4, 4, 9)
+    assert ch[0, 0, 0].tolist() == [1, 1, 1, 2, 2, 2, 3, 3, 3]
+
+
+def test_paired_replay_keeps_states_beside_frames():
+    replay = PairedReplay(10, (4, 4, 3), state_dim=2)
+    i = replay.add(frame(7), np.array([1.0, 2.0]))
+    j = replay.add(frame(8), np.array([3.0, 4.0]), i)
+    assert replay.states(np.array([j, i])).tolist() == [[3.0, 4.0], [1.0, 2.0]]
+    rng = np.random.default_rng(0)
+    assert set(replay.sample_indices(50, rng).tolist()) == {i, j}
