@@ -18,7 +18,7 @@ from typing import Any
 ALGORITHMS = ("vgaifo-so", "gaifo", "vgaifo", "tcn", "control-constant", "control-untrained-d")
 """Imitation algorithms; the two `control-*` ones expose survival bias (DESIGN.md section 4)."""
 
-VISUAL_ALGORITHMS = ("vgaifo-so", "vgaifo", "tcn")
+VISUAL_ALGORITHMS = ("vgaifo-so", "vgaifo", "tcn", "control-untrained-d")
 """Algorithms that need rendered frames from the imitator's rollouts."""
 
 
@@ -206,6 +206,8 @@ class SACConfig:
     log_std_max: float = 2.0
     # Evaluate the deterministic policy every this many env steps (and at the end).
     eval_every_steps: int = 10_000
+    # Stop once an evaluation's mean return reaches this (the expert threshold plus a margin); None: never.
+    stop_at_return: float | None = None
 
     def __post_init__(self) -> None:
         checks = [

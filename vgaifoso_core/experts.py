@@ -182,13 +182,17 @@ def _train_sac_expert(cfg: TrainConfig, out: Path, log: Callable[[str], None]) -
                 f"best {best[0]:.1f} alpha {metrics.get('alpha', learner.alpha):.4f} "
                 f"entropy {metrics.get('entropy', float('nan')):.2f} q {metrics.get('q_mean', float('nan')):.1f} "
                 f"{rate:.0f} steps/s {now - start:.0f}s")
+            if sac.stop_at_return is not None and evaluation.mean_return >= sac.stop_at_return:
+                log(f"expert {cfg.env.id} sac: eval {evaluation.mean_return:.1f} reached stop_at_return "
+                    f"{sac.stop_at_return:.1f}; stopping at step {step}")
+                break
     env.close()
     actor = SACActor(env.state_dim, env.action_dim, env.action_low, env.action_high, sac.hidden_sizes,
                      sac.log_std_min, sac.log_std_max)
     actor.load_state_dict(best[1])
     final = run_episodes(actor.deterministic_action, cfg.env, 10, seed=1000)
     meta = {
-        "env": cfg.env.id, "algorithm": "sac", "training_steps": cfg.total_steps,
+        "env": cfg.env.id, "algorithm": "sac", "training_steps": step,
         "best_checkpoint_steps": best[2], "seed": cfg.seed, "wall_time_s": round(time.time() - start, 1),
         "mean_return": final.mean_return, "std_return": final.std_return, "eval_episodes": 10,
         "random_return": random_return(cfg.env), "gymnasium": gymnasium.__version__,

@@ -1,0 +1,48 @@
+"""Shared fixtures: a private cache folder, and small real demo recordings of the shipped expert."""
+
+from __future__ import annotations
+
+import os
+from dataclasses import replace
+from pathlib import Path
+
+import pytest
+
+
+@pytest.fixture(scope="session", autouse=True)
+def private_cache(tmp_path_factory) -> Path:
+    """Random returns and default demos go to a fresh folder, never the user's cache."""
+    path = tmp_path_factory.mktemp("vgaifoso-cache")
+    os.environ["VGAIFOSO_CACHE"] = str(path)
+    return path
+
+
+@pytest.fixture(scope="session")
+def ip_demos(tmp_path_factory) -> Path:
+    """Three rendered demos of the shipped InvertedPendulum-v5 expert, 64x64, with the states file."""
+    from vgaifoso_core.config import EnvConfig
+    from vgaifoso_core.demos import save_demos
+    from vgaifoso_core.experts import load_expert, record_demos
+
+    expert = load_expert("InvertedPendulum-v5")
+    video, states = record_demos(expert.act, EnvConfig(), episodes=3, seed=11)
+    path = tmp_path_factory.mktemp("demos") / "ip.npz"
+    save_demos(path, video, states)
+    return path
+
+
+def tiny_config(algo: str, **changes):
+    """A run of a few small iterations: 2 envs x 128 steps, light observer and discriminator work."""
+    from vgaifoso_core.config import from_dict
+
+    table = {
+        "algo": algo, "seed": 3, "total_steps": 512, "num_demos": 3, "eval_episodes": 1, "checkpoint_every": 1,
+        "env": {"num_envs": 2},
+        "ppo": {"rollout_steps": 128, "minibatches": 4, "epochs": 2},
+        "observer": {"minibatches_per_epoch": 2, "batch_size": 32, "expert_transitions_per_iteration": 256,
+                     "analysis_frames": 64},
+        "discriminator": {"batch_size": 64, "epochs": 1},
+        "tcn": {"pretrain_updates": 3, "batch_size": 8},
+    }
+    cfg = from_dict(table)
+    return replace(cfg, **changes) if changes else cfg
