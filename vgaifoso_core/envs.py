@@ -10,6 +10,7 @@ discriminator and GAE need, and the caller decides when to reset.
 from __future__ import annotations
 
 import difflib
+import time
 from collections import deque
 from dataclasses import dataclass
 from typing import Any, SupportsFloat
@@ -17,6 +18,7 @@ from typing import Any, SupportsFloat
 import vgaifoso_core  # noqa: F401  (sets MUJOCO_GL before mujoco is imported)
 import gymnasium as gym
 import mujoco
+
 import numpy as np
 
 from vgaifoso_core.config import EnvConfig
@@ -127,6 +129,7 @@ class PairedEnv:
         self._action_dtype = space.dtype
         self._frames: deque[np.ndarray] = deque(maxlen=env_cfg.frame_stack)
         self._episode_over = True  # no episode until the first reset
+        self.render_seconds = 0.0  # time spent rendering, for the iteration's phase split
 
     # -- shapes ------------------------------------------------------------------------------
 
@@ -217,7 +220,9 @@ class PairedEnv:
     def _render_and_keep(self, reset: bool) -> np.ndarray | None:
         if self.renderer is None:
             return None
+        t0 = time.perf_counter()
         frame = self.renderer.render(self.data)
+        self.render_seconds += time.perf_counter() - t0
         if reset:
             self._frames.clear()
         self._frames.append(frame)

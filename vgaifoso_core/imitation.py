@@ -10,6 +10,7 @@ transitions in `rewards`. Which demonstration data a model may read is fixed her
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -133,7 +134,9 @@ class VGAIfOSOReward(RewardModel):
         return {"observer_loss": float(np.mean(losses))}
 
     def update(self, batch, rng, generator):
+        t0 = time.perf_counter()
         metrics = self._train_observer(batch, rng, generator)
+        t1 = time.perf_counter()
         # The observer is frozen from here on: only predictions, no gradient steps, until next iteration.
         both = np.stack([batch.frame_t, batch.frame_t1])
         s_hat = self._predict_replay(both)
@@ -145,12 +148,16 @@ class VGAIfOSOReward(RewardModel):
         pick = rng.integers(0, len(self.expert_t), size=self.cfg.observer.expert_transitions_per_iteration)
         expert_hat = self._predict_demo(np.stack([self.expert_t[pick], self.expert_t1[pick]]))
         expert_inputs = _concat(expert_hat[0], expert_hat[1])
+        t2 = time.perf_counter()
         if self.train_discriminator:
             d_metrics = self.discriminator.update(self._imitator_inputs, expert_inputs, rng, generator)
             metrics.update({f"discriminator_{k}": v for k, v in d_metrics.items()})
+        t3 = time.perf_counter()
         if self.analysis_states is not None:
             pred = self._predict_demo(self._analysis_idx)
             metrics["observer_l2_error_expert"] = mean_l2_error(pred, self.analysis_states.states[self._analysis_idx])
+        metrics.update({"time_observer_train_s": t1 - t0, "time_observer_inference_s": t2 - t1,
+                        "time_discriminator_s": t3 - t2, "time_observer_analysis_s": time.perf_counter() - t3})
         return metrics
 
     def rewards(self, batch):

@@ -28,6 +28,7 @@ class Rollout:
     # (true return, length) of each episode that ended during this rollout.
     finished_episodes: list[tuple[float, int]] = field(default_factory=list)
     frames_rendered: int = 0
+    render_seconds: float = 0.0
 
 
 class RolloutCollector:
@@ -73,6 +74,7 @@ class RolloutCollector:
         time_index = np.zeros((steps, n), dtype=np.int64)
         finished: list[tuple[float, int]] = []
         rendered = 0
+        render_before = sum(env.render_seconds for env in self.envs)
         for t in range(steps):
             states[t] = self._states
             act, log_probs[t], values[t] = policy.act(self._states, generator)
@@ -105,7 +107,8 @@ class RolloutCollector:
             time_index=flat(time_index),
         )
         batch = PPOBatch(states, next_states, actions, log_probs, values, terminated, truncated)
-        return Rollout(batch, transitions, env_rewards, finished, rendered)
+        render_seconds = sum(env.render_seconds for env in self.envs) - render_before
+        return Rollout(batch, transitions, env_rewards, finished, rendered, render_seconds)
 
     def close(self) -> None:
         for env in self.envs:

@@ -109,7 +109,7 @@ class ImitationTrainer:
             "env_steps": self.collector.total_steps,
             "frames_rendered": rollout.frames_rendered,
             "imitation_reward_mean": float(rewards.mean()),
-            "time_rollout_s": t1 - t0, "time_reward_model_update_s": t2 - t1,
+            "time_rollout_s": t1 - t0, "time_render_s": rollout.render_seconds, "time_reward_model_update_s": t2 - t1,
             "time_reward_s": t3 - t2, "time_ppo_s": t4 - t3,
         })
         if rollout.finished_episodes:

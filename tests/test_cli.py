@@ -1,0 +1,98 @@
+"""The `vgaifoso` command line, run as a user would: real experts, real demos, real runs."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from vgaifoso_core.demos import states_path_for
+
+REPO = Path(__file__).resolve().parent.parent
+
+
+def vgaifoso(*args: str, check: bool = True) -> subprocess.CompletedProcess:
+    proc = subprocess.run([sys.executable, "-m", "vgaifoso_core.cli", *args], capture_output=True, text=True,
+                          cwd=REPO, timeout=600)
+    if check and proc.returncode != 0:
+        raise AssertionError(f"exit {proc.returncode}\n{proc.stderr[-3000:]}")
+    return proc
+
+
+def test_expert_eval_json_reaches_the_shipped_return():
+    out = json.loads(vgaifoso("expert", "eval", "--env", "InvertedPendulum-v5", "--episodes", "3", "--json").stdout)
+    assert out["env"] == "InvertedPendulum-v5" and out["mean_return"] == 1000.0 and out["std_return"] == 0.0
+
+
+def test_demos_record_writes_video_and_separate_states(tmp_path):
+    out = tmp_path / "d.npz"
+    rec = json.loads(vgaifoso("demos", "record", "--env", "InvertedPendulum-v5", "--episodes", "2", "--out", str(out),
+                              "--frame-size", "48").stdout)
+    assert rec["episodes"] == 2 and rec["mean_return"] == 1000.0 and rec["frames"] == 2 * 1001
+    assert out.is_file() and states_path_for(out).is_file()
+    # recording again to the same file refuses and leaves it as it was
+    before = out.read_bytes()
+    again = vgaifoso("demos", "record", "--env", "InvertedPendulum-v5", "--episodes", "1", "--out", str(out), check=False)
+    assert again.returncode == 2 and "exists" in again.stderr and out.read_bytes() == before
+
+
+@pytest.fixture(scope="module")
+def small_run(tmp_path_factory, ip_demos):
+    run = tmp_path_factory.mktemp("run") / "r"
+    cfg = tmp_path_factory.mktemp("cfg") / "c.toml"
+    cfg.write_text('eval_episodes = 1\nnum_demos = 3\n[env]\nnum_envs = 2\n[ppo]\nrollout_steps = 128\nminibatches = 4\n'
+                   'epochs = 2\n[observer]\nminibatches_per_epoch = 2\nbatch_size = 32\n')
+    proc = vgaifoso("train", "--algo", "vgaifo-so", "--env", "InvertedPendulum-v5", "--demos", str(ip_demos),
+                    "--config", str(cfg), "--total-steps", "512", "--out", str(run))
+    return run, json.loads(proc.stdout.strip().splitlines()[-1]), proc.stderr
+
+
+def test_train_writes_plots_video_and_progress(small_run):
+    run, summary, stderr = small_run
+    assert summary["env_steps"] == 512 and summary["algo"] == "vgaifo-so"
+    for name in ("learning_curve.png", "expert_vs_imitator.gif", "metrics.jsonl", "config.toml", "summary.json"):
+        assert (run / name).stat().st_size > 0, name
+    assert "it 2/2" in stderr and "eta" in stderr and "normalized return" in stderr
+
+
+def test_eval_run_dir_json(small_run):
+    run, summary, _ = small_run
+    out = json.loads(vgaifoso("eval", str(run), "--episodes", "2", "--json").stdout)
+    assert set(out) >= {"normalized_return", "mean_return", "env_steps", "algo", "env"}
+    assert out["env_steps"] == 512 and out["algo"] == "vgaifo-so" and out["env"] == "InvertedPendulum-v5"
+    assert out["mean_return"] > 0
+
+
+def test_train_refuses_to_overwrite_a_run(small_run, ip_demos):
+    run, _, _ = small_run
+    before = (run / "checkpoint.pt").read_bytes()
+    proc = vgaifoso("train", "--algo", "gaifo", "--env", "InvertedPendulum-v5", "--demos", str(ip_demos),
+                    "--out", str(run), check=False)
+    assert proc.returncode == 2 and "already holds a run" in proc.stderr
+    assert (run / "checkpoint.pt").read_bytes() == before
+
+
+@pytest.mark.parametrize("args, phrase", [
+    (["--env", "InvertedPendulum-v9"], "unknown env id"),
+    (["--env", "Hopper-v5"], "recorded for InvertedPendulum-v5"),
+    (["--config", "/nonexistent.toml"], "does not exist"),
+    (["--num-demos", "50"], "num_demos"),
+])
+def test_train_bad_input_is_one_clear_line(args, phrase, ip_demos, tmp_path):
+    proc = vgaifoso("train", "--algo", "vgaifo-so", "--env", "InvertedPendulum-v5", "--demos", str(ip_demos),
+                    "--out", str(tmp_path / "x"), *args, check=False)
+    assert proc.returncode == 2, proc.stderr[-2000:]
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("vgaifoso: error:") and phrase in lines[0], proc.stderr
+    assert not (tmp_path / "x").exists()
+
+
+def test_train_refuses_demos_of_another_frame_size(tmp_path, ip_demos):
+    small = tmp_path / "small.npz"
+    vgaifoso("demos", "record", "--env", "InvertedPendulum-v5", "--episodes", "1", "--out", str(small), "--frame-size", "32")
+    proc = vgaifoso("train", "--algo", "vgaifo-so", "--env", "InvertedPendulum-v5", "--demos", str(small),
+                    "--out", str(tmp_path / "y"), check=False)
+    assert proc.returncode == 2 and "32x32" in proc.stderr and "64x64" in proc.stderr
