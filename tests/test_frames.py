@@ -19,23 +19,38 @@ def test_stack_indices_pad_at_episode_start():
 def test_store_rebuilds_stacks_within_episodes():
     store = FrameStore(100, (4, 4, 3))
     a0 = store.add(frame(1))
-    store.add(frame(2), a0)
+    store.add(frame(2), previous=a0)
     b0 = store.add(frame(3))  # a new episode starts
-    store.add(frame(4), b0)
+    store.add(frame(4), previous=b0)
     stacks = store.stacks(np.array([1, 2, 3]), 3)
     assert stacks[:, :, 0, 0, 0].tolist() == [[1, 1, 2], [3, 3, 3], [3, 3, 4]]
 
 
+def test_interleaved_envs_never_mix_their_frames():
+    """Two envs writing in turn: each stack holds only its own env's frames, in order."""
+    store = FrameStore(100, (4, 4, 3))
+    last = {"a": None, "b": None}
+    for t in range(4):
+        for env, base in (("a", 10), ("b", 20)):
+            last[env] = store.add(frame(base + t), previous=last[env])
+    stacks = store.stacks(np.array([last["a"], last["b"]]), 3)
+    assert stacks[:, :, 0, 0, 0].tolist() == [[11, 12, 13], [21, 22, 23]]
+    first = store.stacks(np.array([0, 1]), 3)  # each env's first frame, padded with itself
+    assert first[:, :, 0, 0, 0].tolist() == [[10, 10, 10], [20, 20, 20]]
+
+
 def test_ring_buffer_overwrites_oldest_and_refuses_evicted_indices():
     store = FrameStore(3, (4, 4, 3))
-    start = store.add(frame(0))
+    prev = store.add(frame(0))
     for v in range(1, 5):
-        store.add(frame(v), start)
+        prev = store.add(frame(v), previous=prev)
     assert len(store) == 3 and store.oldest == 2 and store.newest == 4
-    # the episode started at index 0, now evicted: stacks pad from the oldest frame held
+    # frames 0 and 1 are gone: stacks reaching back to them repeat the oldest frame held
     assert store.stacks(np.array([2, 4]), 3)[:, :, 0, 0, 0].tolist() == [[2, 2, 2], [2, 3, 4]]
     with pytest.raises(IndexError):
         store.frames(np.array([1]))
+    with pytest.raises(IndexError):
+        store.add(frame(9), previous=99)
 
 
 def test_stacks_to_channels_orders_oldest_first():
@@ -48,7 +63,7 @@ def test_stacks_to_channels_orders_oldest_first():
 def test_paired_replay_keeps_states_beside_frames():
     replay = PairedReplay(10, (4, 4, 3), state_dim=2)
     i = replay.add(frame(7), np.array([1.0, 2.0]))
-    j = replay.add(frame(8), np.array([3.0, 4.0]), i)
+    j = replay.add(frame(8), np.array([3.0, 4.0]), previous=i)
     assert replay.states(np.array([j, i])).tolist() == [[3.0, 4.0], [1.0, 2.0]]
     rng = np.random.default_rng(0)
     assert set(replay.sample_indices(50, rng).tolist()) == {i, j}

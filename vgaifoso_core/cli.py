@@ -55,7 +55,7 @@ def cmd_expert_train(args: argparse.Namespace) -> int:
     cfg = _with_overrides(_load_config(args.config, base), args)
     make_env(cfg.env).close()  # an unknown env id fails here, before anything is written
     out = Path(args.out) if args.out else expert_path(cfg.env.id)
-    _log(f"training a PPO expert for {cfg.env.id}: {cfg.total_steps} steps, seed {cfg.seed} -> {out}")
+    _log(f"training a {cfg.expert_algo.upper()} expert for {cfg.env.id}: {cfg.total_steps} steps, seed {cfg.seed} -> {out}")
     meta = train_expert(cfg, out, log=_log)
     print(json.dumps({k: meta[k] for k in ("env", "mean_return", "std_return", "training_steps", "wall_time_s")}))
     return 0
@@ -159,7 +159,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", required=True)
 
     expert = sub.add_parser("expert", help="train or evaluate demonstrators").add_subparsers(dest="expert_command", required=True)
-    et = expert.add_parser("train", help="PPO on the true reward")
+    et = expert.add_parser("train", help="PPO or SAC on the true reward")
     et.add_argument("--env", required=True)
     et.add_argument("--config", help="TOML config (default: configs/experts/<ENV>.toml when present)")
     et.add_argument("--total-steps", type=int)

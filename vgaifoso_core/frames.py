@@ -1,9 +1,8 @@
 """Frames stored once, frame stacks rebuilt on read.
 
 A frame stack O_t is the last k frames ending at t. Storing stacks would hold every frame k times;
-instead each frame is stored once with the index of its episode's first frame, and a stack is
-gathered as frames[max(t - j, start)] for j = k-1..0: at the start of an episode the first frame is
-repeated (the padding the paper's frame stacking implies).
+instead each frame is stored once and a stack is gathered from its episode's frames t-k+1..t, the
+first frame repeated where t < k-1 (the padding the paper's frame stacking implies).
 """
 
 from __future__ import annotations
@@ -31,18 +30,20 @@ def stacks_to_channels(stacks: np.ndarray) -> np.ndarray:
 
 
 class FrameStore:
-    """A FIFO ring buffer of frames, each stored once, with the episode start of each.
+    """A FIFO ring buffer of frames, each stored once, linked to the previous frame of its episode.
 
-    Indices are global (they keep growing); a frame is readable while it is among the newest
-    `capacity` frames. A stack whose older frames were already overwritten is padded from the
-    oldest frame still held, which only ever happens to the oldest stacks of the buffer.
+    Frames of several envs arrive interleaved, so an episode's frames are not contiguous here:
+    each frame keeps the global index of the frame before it in its episode (itself at the start),
+    and a stack follows those links back. Indices are global (they keep growing); a frame is
+    readable while it is among the newest `capacity` frames, and a link into frames already
+    overwritten repeats the oldest frame still held (which only touches the oldest stacks).
     """
 
     def __init__(self, capacity: int, frame_shape: tuple[int, int, int]):
         self.capacity = int(capacity)
         self.frame_shape = tuple(frame_shape)
         self._frames = np.zeros((self.capacity, *self.frame_shape), dtype=np.uint8)
-        self._episode_start = np.zeros(self.capacity, dtype=np.int64)
+        self._previous = np.zeros(self.capacity, dtype=np.int64)
         self._next = 0  # global index of the next frame to write
 
     def __len__(self) -> int:
@@ -58,12 +59,15 @@ class FrameStore:
         """Global index of the newest frame (-1 when empty)."""
         return self._next - 1
 
-    def add(self, frame: np.ndarray, episode_start: int | None = None) -> int:
-        """Store one frame; episode_start is the global index of its episode's first frame (None: this one)."""
+    def add(self, frame: np.ndarray, previous: int | None = None) -> int:
+        """Store one frame; `previous` is the global index of the frame before it in its episode
+        (None: this frame starts an episode)."""
         idx = self._next
+        if previous is not None and not (0 <= previous < idx):
+            raise IndexError(f"previous frame {previous} must be an earlier frame than {idx}")
         slot = idx % self.capacity
         self._frames[slot] = frame
-        self._episode_start[slot] = idx if episode_start is None else episode_start
+        self._previous[slot] = idx if previous is None else previous
         self._next += 1
         return idx
 
@@ -73,13 +77,21 @@ class FrameStore:
         self._check(indices)
         return self._frames[indices % self.capacity]
 
-    def stacks(self, indices: np.ndarray, stack: int) -> np.ndarray:
-        """Frame stacks ending at the global indices, [B, stack, H, W, C], oldest frame first."""
+    def stack_indices(self, indices: np.ndarray, stack: int) -> np.ndarray:
+        """Global indices of the frames of each stack, oldest first, [B, stack]."""
         indices = np.asarray(indices, dtype=np.int64)
         self._check(indices)
-        start = np.maximum(self._episode_start[indices % self.capacity], self.oldest)
-        gather = stack_indices(indices, start, stack)
-        return self._frames[gather % self.capacity]
+        columns = [indices]
+        current = indices
+        for _ in range(stack - 1):
+            earlier = self._previous[current % self.capacity]
+            current = np.where(earlier < self.oldest, current, earlier)
+            columns.append(current)
+        return np.stack(columns[::-1], axis=1)
+
+    def stacks(self, indices: np.ndarray, stack: int) -> np.ndarray:
+        """Frame stacks ending at the global indices, [B, stack, H, W, C], oldest frame first."""
+        return self._frames[self.stack_indices(indices, stack) % self.capacity]
 
     def _check(self, indices: np.ndarray) -> None:
         if indices.size and (indices.min() < self.oldest or indices.max() > self.newest):

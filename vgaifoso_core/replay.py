@@ -25,8 +25,9 @@ class PairedReplay:
     def capacity(self) -> int:
         return self.frames.capacity
 
-    def add(self, frame: np.ndarray, state: np.ndarray, episode_start: int | None = None) -> int:
-        idx = self.frames.add(frame, episode_start)
+    def add(self, frame: np.ndarray, state: np.ndarray, previous: int | None = None) -> int:
+        """Store a frame and the state it shows; `previous` links it to the frame before it (None: episode start)."""
+        idx = self.frames.add(frame, previous)
         self._states[idx % self.capacity] = state
         return idx
 

@@ -42,7 +42,6 @@ class RolloutCollector:
         self.action_dim = envs[0].action_dim
         self._states = np.zeros((n, self.state_dim))
         self._frame = np.full(n, -1, dtype=np.int64)  # replay index of the current state's frame
-        self._episode_start = np.full(n, -1, dtype=np.int64)
         self._t = np.zeros(n, dtype=np.int64)
         self._return = np.zeros(n)
         self.total_steps = 0
@@ -55,9 +54,7 @@ class RolloutCollector:
         self._return[i] = 0.0
         if self.replay is not None:
             assert frame is not None, "visual collection needs envs that render"
-            idx = self.replay.add(frame, state)
-            self._frame[i] = idx
-            self._episode_start[i] = idx
+            self._frame[i] = self.replay.add(frame, state)
 
     def collect(self, policy: Policy, steps: int, generator: torch.Generator | None = None) -> Rollout:
         n = len(self.envs)
@@ -89,7 +86,7 @@ class RolloutCollector:
                 time_index[t, i] = self._t[i]
                 if self.replay is not None:
                     frame_t[t, i] = self._frame[i]
-                    self._frame[i] = self.replay.add(step.frame, step.state, int(self._episode_start[i]))
+                    self._frame[i] = self.replay.add(step.frame, step.state, previous=int(self._frame[i]))
                     frame_t1[t, i] = self._frame[i]
                     rendered += 1
                 if step.terminated or step.truncated:
