@@ -1,0 +1,56 @@
+"""Contact sheets of what the observer sees: 8 frames of one expert episode per env, 64x64, tiled.
+
+    python scripts/contact_sheets.py [--out docs/frames] [ENV ...]
+
+Each sheet also states the frames' pixel statistics, so a blank or constant render is visible at once.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import numpy as np
+
+from vgaifoso_core.config import EnvConfig
+from vgaifoso_core.envs import PairedEnv
+from vgaifoso_core.experts import load_expert
+from vgaifoso_core.paths import experts_dir
+
+
+def sheet(env_id: str, steps: int = 200, tiles: int = 8, scale: int = 2) -> tuple[np.ndarray, dict]:
+    expert = load_expert(env_id)
+    with PairedEnv(EnvConfig(id=env_id), seed=0, for_evaluation=True) as env:
+        state, frame = env.reset(seed=0)
+        frames = [frame]
+        for _ in range(steps):
+            step = env.step(expert.act(state))
+            frames.append(step.frame)
+            state = step.state
+            if step.done:
+                break
+    pick = np.linspace(0, len(frames) - 1, tiles).astype(int)
+    chosen = np.stack([frames[i] for i in pick])
+    row = np.concatenate(list(chosen), axis=1)
+    stats = {"frames": len(frames), "mean": float(chosen.mean()), "std_over_time": float(np.stack(frames).std(0).mean())}
+    return row.repeat(scale, 0).repeat(scale, 1), stats
+
+
+def main() -> None:
+    import imageio.v2 as imageio
+
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("envs", nargs="*")
+    p.add_argument("--out", default="docs/frames")
+    args = p.parse_args()
+    envs = args.envs or sorted(d.name for d in experts_dir().iterdir() if (d / "expert.json").is_file())
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    for env_id in envs:
+        image, stats = sheet(env_id)
+        imageio.imwrite(out / f"{env_id}.png", image)
+        print(f"{env_id}: {out / (env_id + '.png')} {stats}")
+
+
+if __name__ == "__main__":
+    main()
