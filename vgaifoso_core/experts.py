@@ -125,15 +125,21 @@ def train_expert(cfg: TrainConfig, out: Path, log: Callable[[str], None] = print
     collector.close()
     policy = Policy(collector.state_dim, collector.action_dim, cfg.ppo)
     policy.load_weights(best[1])
-    final = run_episodes(policy.deterministic_action, cfg.env, 10, seed=1000)
+    return _finish_expert(cfg, out, policy, "ppo", collector.total_steps, best[2], start, EXPERT_CONFIG_KEYS)
+
+
+def _finish_expert(cfg: TrainConfig, out: Path, actor, algorithm: str, steps: int, best_steps: int, start: float,
+                   config_keys: tuple[str, ...]) -> dict:
+    """Measure the kept policy on 10 deterministic episodes, write the expert folder, return its JSON."""
+    final = run_episodes(actor.deterministic_action, cfg.env, 10, seed=1000)
     meta = {
-        "env": cfg.env.id, "algorithm": "ppo", "training_steps": collector.total_steps,
-        "best_checkpoint_steps": best[2], "seed": cfg.seed, "wall_time_s": round(time.time() - start, 1),
+        "env": cfg.env.id, "algorithm": algorithm, "training_steps": steps,
+        "best_checkpoint_steps": best_steps, "seed": cfg.seed, "wall_time_s": round(time.time() - start, 1),
         "mean_return": final.mean_return, "std_return": final.std_return, "eval_episodes": 10,
         "random_return": random_return(cfg.env), "gymnasium": gymnasium.__version__,
-        "config": {k: v for k, v in config_mod.to_dict(cfg).items() if k in EXPERT_CONFIG_KEYS},
+        "config": {k: v for k, v in config_mod.to_dict(cfg).items() if k in config_keys},
     }
-    save_expert(out, policy, meta)
+    save_expert(out, actor, meta)
     return meta
 
 
@@ -190,16 +196,7 @@ def _train_sac_expert(cfg: TrainConfig, out: Path, log: Callable[[str], None]) -
     actor = SACActor(env.state_dim, env.action_dim, env.action_low, env.action_high, sac.hidden_sizes,
                      sac.log_std_min, sac.log_std_max)
     actor.load_state_dict(best[1])
-    final = run_episodes(actor.deterministic_action, cfg.env, 10, seed=1000)
-    meta = {
-        "env": cfg.env.id, "algorithm": "sac", "training_steps": step,
-        "best_checkpoint_steps": best[2], "seed": cfg.seed, "wall_time_s": round(time.time() - start, 1),
-        "mean_return": final.mean_return, "std_return": final.std_return, "eval_episodes": 10,
-        "random_return": random_return(cfg.env), "gymnasium": gymnasium.__version__,
-        "config": {k: v for k, v in config_mod.to_dict(cfg).items() if k in SAC_EXPERT_CONFIG_KEYS},
-    }
-    save_expert(out, actor, meta)
-    return meta
+    return _finish_expert(cfg, out, actor, "sac", step, best[2], start, SAC_EXPERT_CONFIG_KEYS)
 
 
 def record_demos(act: Callable[[np.ndarray], np.ndarray], env_cfg: EnvConfig, episodes: int, seed: int,
