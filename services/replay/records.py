@@ -1,0 +1,230 @@
+"""One environment step as the rollout workers write it, and its msgpack wire format.
+
+Records cross process and machine boundaries (Ray workers -> Redis -> learners), so the format is
+explicit and self-checking: msgpack only (unpickling untrusted bytes can run code), numpy arrays
+as raw little-endian bytes with their dtype and shape, and a schema version so that a reader never
+misreads records written by another version. Anything a reader cannot fully validate is refused
+with `RecordError`, never half-decoded.
+"""
+
+from __future__ import annotations
+
+import math
+import operator
+from dataclasses import dataclass, fields
+from typing import Any
+
+import msgpack
+import numpy as np
+
+SCHEMA_VERSION = 1
+"""Bump on any change to the fields or their meaning; readers refuse other versions."""
+
+DEFAULT_MAX_RECORD_BYTES = 8 * 1024 * 1024
+"""Largest encoded record accepted (a 64x64x3 frame + state is about 12.5 kB; 1024x1024x3 about 3 MB)."""
+
+MAX_ID_LENGTH = 256
+"""Longest run id or episode id (ids are part of store keys)."""
+
+_ARRAY_DTYPES = {"state": np.dtype("<f8"), "frame": np.dtype("|u1"), "action": np.dtype("<f4")}
+"""The one dtype each array field may have on the wire (the dtype whitelist)."""
+
+_ARRAY_NDIM = {"state": 1, "frame": 3, "action": 1}
+
+
+class RecordError(ValueError):
+    """Bytes that are not a valid record of this schema (garbage, truncated, oversized, other schema)."""
+
+
+@dataclass(frozen=True, eq=False, repr=False)
+class StepRecord:
+    """What one env step leaves in the replay store; the frame at step t of an episode with its state.
+
+    The action fields belong to the step that led *to* this state: `action` was taken in the state
+    of record t-1 under `policy_version`, with `log_prob` of it and `value` of that earlier state.
+    The reset record (t=0) has no action. Arrays are copied on construction unless already
+    read-only, so a worker may reuse its render buffer; they are read-only afterwards.
+
+    Fields: state float64 [state_dim]; frame uint8 [H, W, 3]; action float32 [action_dim] or None.
+    """
+
+    run_id: str
+    worker_id: int
+    seq: int
+    """Per-worker sequence number, strictly increasing across all of the worker's records."""
+    episode_id: str
+    """Unique across workers, e.g. f"{worker_id}-{n}"."""
+    t: int
+    """Step index in the episode; the reset frame is t=0."""
+    state: np.ndarray
+    frame: np.ndarray
+    action: np.ndarray | None
+    log_prob: float | None
+    value: float | None
+    terminated: bool
+    truncated: bool
+    policy_version: int
+
+    def __post_init__(self) -> None:
+        for name in ("run_id", "episode_id"):
+            text = getattr(self, name)
+            if not isinstance(text, str) or not 0 < len(text) <= MAX_ID_LENGTH:
+                raise ValueError(f"{name} must be a non-empty str of at most {MAX_ID_LENGTH} chars, got {text!r}")
+        for name in ("worker_id", "seq", "t", "policy_version"):
+            object.__setattr__(self, name, _non_negative_int(name, getattr(self, name)))
+        for name in ("terminated", "truncated"):
+            flag = getattr(self, name)
+            if not isinstance(flag, (bool, np.bool_)):
+                raise ValueError(f"{name} must be a bool, got {type(flag).__name__}")
+            object.__setattr__(self, name, bool(flag))
+        for name in ("log_prob", "value"):
+            number = getattr(self, name)
+            if number is not None:
+                if isinstance(number, (bool, np.bool_)) or not isinstance(number, (int, float, np.floating, np.integer)):
+                    raise ValueError(f"{name} must be a float or None, got {type(number).__name__}")
+                object.__setattr__(self, name, float(number))
+
+        frame = self.frame
+        if not isinstance(frame, np.ndarray) or frame.dtype != np.uint8:
+            # No silent cast: a float frame in [0, 1] would become all zeros.
+            raise ValueError(f"frame must be a uint8 array, got {getattr(frame, 'dtype', type(frame).__name__)}")
+        if frame.ndim != 3 or frame.shape[2] != 3 or frame.shape[0] == 0 or frame.shape[1] == 0:
+            raise ValueError(f"frame must have shape [H, W, 3], got {frame.shape}")
+        object.__setattr__(self, "frame", _frozen(frame, np.uint8))
+        state = _frozen(np.asarray(self.state), np.float64)
+        if state.ndim != 1 or state.size == 0:
+            raise ValueError(f"state must have shape [state_dim], got {state.shape}")
+        object.__setattr__(self, "state", state)
+        if (self.action is None) != (self.t == 0):
+            raise ValueError(f"action must be None exactly at t=0 (the reset frame); t={self.t}")
+        if self.action is not None:
+            action = _frozen(np.asarray(self.action), np.float32)
+            if action.ndim != 1:
+                raise ValueError(f"action must have shape [action_dim], got {action.shape}")
+            object.__setattr__(self, "action", action)
+
+    def __repr__(self) -> str:
+        action = None if self.action is None else self.action.shape
+        return (
+            f"StepRecord(run_id={self.run_id!r}, worker_id={self.worker_id}, seq={self.seq}, "
+            f"episode_id={self.episode_id!r}, t={self.t}, state={self.state.shape}, frame={self.frame.shape}, "
+            f"action={action}, policy_version={self.policy_version})"
+        )
+
+    @property
+    def key(self) -> tuple[str, int]:
+        """(episode_id, t): how stores address a record."""
+        return (self.episode_id, self.t)
+
+
+def _non_negative_int(name: str, value: Any) -> int:
+    if isinstance(value, (bool, np.bool_)):
+        raise ValueError(f"{name} must be an int, got bool")
+    try:
+        number = operator.index(value)
+    except TypeError:
+        raise ValueError(f"{name} must be an int, got {type(value).__name__}") from None
+    if number < 0:
+        raise ValueError(f"{name} must be >= 0, got {number}")
+    return number
+
+
+def _frozen(array: np.ndarray, dtype: type) -> np.ndarray:
+    """A read-only array of `dtype`: copied unless it already is one (decoded arrays are not copied)."""
+    if array.dtype == dtype and not array.flags.writeable:
+        return array
+    out = np.array(array, dtype=dtype, copy=True)
+    out.flags.writeable = False
+    return out
+
+
+_FIELDS = tuple(f.name for f in fields(StepRecord))
+_WIRE_KEYS = frozenset(("schema", *_FIELDS))
+
+
+def _pack_array(name: str, array: np.ndarray) -> list[Any]:
+    dtype = _ARRAY_DTYPES[name]
+    data = np.ascontiguousarray(array, dtype=dtype)
+    return [dtype.str, list(data.shape), data.tobytes()]
+
+
+def encode_record(rec: StepRecord, max_bytes: int = DEFAULT_MAX_RECORD_BYTES) -> bytes:
+    """msgpack bytes of a record; ValueError if it would exceed `max_bytes` (readers would refuse it)."""
+    table: dict[str, Any] = {"schema": SCHEMA_VERSION}
+    for name in _FIELDS:
+        value = getattr(rec, name)
+        if name in _ARRAY_DTYPES and value is not None:
+            value = _pack_array(name, value)
+        table[name] = value
+    data = msgpack.packb(table, use_bin_type=True)
+    if len(data) > max_bytes:
+        raise ValueError(f"encoded record is {len(data)} bytes, over the limit of {max_bytes}")
+    return data
+
+
+def decode_record(data: bytes, max_bytes: int = DEFAULT_MAX_RECORD_BYTES) -> StepRecord:
+    """The record in `data`, fully validated; RecordError for anything else."""
+    if not isinstance(data, (bytes, bytearray, memoryview)):
+        raise RecordError(f"record must be bytes, got {type(data).__name__}")
+    if len(data) > max_bytes:
+        raise RecordError(f"record is {len(data)} bytes, over the limit of {max_bytes}")
+    try:
+        # The max_*_len bounds stop a few hostile header bytes from asking for huge allocations.
+        table = msgpack.unpackb(
+            data, raw=False, use_list=True, strict_map_key=True,
+            max_bin_len=max_bytes, max_str_len=4 * MAX_ID_LENGTH, max_array_len=8,
+            max_map_len=len(_WIRE_KEYS), max_ext_len=0,
+        )
+    except Exception as err:  # msgpack raises ValueError, FormatError, StackError, ... on bad input
+        raise RecordError(f"not a msgpack record ({type(err).__name__}: {err}); truncated or garbage bytes?") from None
+    if not isinstance(table, dict):
+        raise RecordError(f"record must be a msgpack map, got {type(table).__name__}")
+    schema = table.get("schema")
+    if schema != SCHEMA_VERSION or isinstance(schema, bool):
+        raise RecordError(f"record schema {schema!r}, this reader knows only schema {SCHEMA_VERSION}")
+    if table.keys() != _WIRE_KEYS:
+        missing = sorted(_WIRE_KEYS - table.keys())
+        extra = sorted(map(str, table.keys() - _WIRE_KEYS))
+        raise RecordError(f"record fields wrong: missing {missing}, unknown {extra}")
+    values = {name: table[name] for name in _FIELDS}
+    _check_wire_types(values)
+    for name in _ARRAY_DTYPES:
+        if values[name] is not None:
+            values[name] = _unpack_array(name, values[name])
+    try:
+        return StepRecord(**values)
+    except ValueError as err:
+        raise RecordError(f"invalid record: {err}") from None
+
+
+def _check_wire_types(values: dict[str, Any]) -> None:
+    """Exact wire types, so that e.g. a bool never passes for an int nor an int for a float."""
+    expected = {
+        "run_id": (str,), "episode_id": (str,), "worker_id": (int,), "seq": (int,), "t": (int,),
+        "policy_version": (int,), "terminated": (bool,), "truncated": (bool,),
+        "log_prob": (float, type(None)), "value": (float, type(None)),
+        "state": (list,), "frame": (list,), "action": (list, type(None)),
+    }
+    for name, types in expected.items():
+        value = values[name]
+        if type(value) not in types:
+            raise RecordError(f"field {name} has wire type {type(value).__name__}")
+
+
+def _unpack_array(name: str, packed: list[Any]) -> np.ndarray:
+    if len(packed) != 3:
+        raise RecordError(f"array {name} must be [dtype, shape, bytes]")
+    dtype_str, shape, raw = packed
+    expected = _ARRAY_DTYPES[name]
+    if dtype_str != expected.str:
+        raise RecordError(f"array {name} has dtype {dtype_str!r}, only {expected.str!r} is accepted")
+    if (
+        type(shape) is not list or len(shape) != _ARRAY_NDIM[name]
+        or not all(type(n) is int and n >= 0 for n in shape)
+    ):
+        raise RecordError(f"array {name} has bad shape {shape!r} (want {_ARRAY_NDIM[name]} non-negative ints)")
+    if type(raw) is not bytes:
+        raise RecordError(f"array {name} data must be msgpack bin, got {type(raw).__name__}")
+    if math.prod(shape) * expected.itemsize != len(raw):
+        raise RecordError(f"array {name}: shape {shape} needs {math.prod(shape) * expected.itemsize} bytes, got {len(raw)}")
+    return np.frombuffer(raw, dtype=expected).reshape(shape)  # read-only view of immutable bytes

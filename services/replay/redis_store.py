@@ -1,0 +1,385 @@
+"""The Redis replay store: records shared by rollout workers and learners on other machines.
+
+Layout, all under the prefix "vgaifoso:{<run_id>}:" (the braces are a Redis hash tag: a run's keys
+share one cluster slot, so the scripts below stay valid on a cluster):
+  rec:<episode_id>:<t>  string, the msgpack record (records.py), each frame stored once
+  index                 sorted set of "<episode_id>:<t>" scored by insertion number: FIFO order,
+                        and O(log n) access by rank for uniform sampling
+  seq                   hash worker_id -> latest stored seq (dedupe of re-sent batches, resume)
+  bytes, counter        encoded bytes held; insertions so far (the next score)
+  meta                  hash: "signature" (frame shape | state size) every record must share
+
+A put is one Lua script call (one round trip, atomic): dedupe by seq, write, index, evict the
+oldest beyond capacity. A sample is one read-only script call that draws ranks and returns each
+stack's frames from the same snapshot, so no eviction can fall between choosing and reading.
+The server should run with `maxmemory-policy noeviction`: Redis then refuses a write script
+outright when full, which surfaces as StoreFullError instead of silently lost records.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Sequence
+from typing import Any, TypeVar
+
+import numpy as np
+import redis
+from redis.backoff import NoBackoff
+from redis.exceptions import AuthenticationError, OutOfMemoryError, ResponseError
+from redis.retry import Retry
+
+from .records import DEFAULT_MAX_RECORD_BYTES, RecordError, StepRecord, decode_record, encode_record
+from .store import (
+    Key, ReplayStore, StackBatch, StoreAuthError, StoreFullError, StoreUnavailableError, assemble,
+    check_batch, check_capacity, check_run_id, check_sample_args, signature, uniform_ranks,
+)
+
+T = TypeVar("T")
+
+_PUT = """#!lua
+local capacity, limit = tonumber(ARGV[1]), tonumber(ARGV[2])
+local sig, prefix, n = ARGV[3], ARGV[4], tonumber(ARGV[5])
+local index, seqs, nbytes, counter, meta = KEYS[1], KEYS[2], KEYS[3], KEYS[4], KEYS[5]
+local fresh, latest = {}, {}
+if n > 0 then
+  local held = redis.call('HGET', meta, 'signature')
+  if held and held ~= sig then
+    return redis.error_reply('VGAIFOSO_SHAPE store holds ' .. held .. ' records, batch has ' .. sig)
+  end
+  for i = 0, n - 1 do
+    local w, s = ARGV[6 + 4 * i], ARGV[7 + 4 * i]
+    local last = latest[w]
+    if last == nil then last = redis.call('HGET', seqs, w) or '-1' end
+    if tonumber(s) > tonumber(last) then
+      if redis.call('EXISTS', prefix .. ARGV[8 + 4 * i]) == 1 then
+        return redis.error_reply('VGAIFOSO_EXISTS ' .. ARGV[8 + 4 * i])
+      end
+      fresh[#fresh + 1] = i
+      latest[w] = s
+    else
+      latest[w] = last
+    end
+  end
+  if #fresh > 0 then
+    local score = redis.call('INCRBY', counter, #fresh) - #fresh
+    local added = 0
+    for _, i in ipairs(fresh) do
+      local member, value = ARGV[8 + 4 * i], ARGV[9 + 4 * i]
+      score = score + 1
+      redis.call('SET', prefix .. member, value)
+      redis.call('ZADD', index, score, member)
+      added = added + string.len(value)
+    end
+    redis.call('INCRBY', nbytes, added)
+    for w, s in pairs(latest) do redis.call('HSET', seqs, w, s) end
+    if not held then redis.call('HSET', meta, 'signature', sig) end
+  end
+end
+local size = redis.call('ZCARD', index)
+local excess = math.min(size - capacity, limit)
+if excess > 0 then
+  local freed = 0
+  for _, member in ipairs(redis.call('ZRANGE', index, 0, excess - 1)) do
+    freed = freed + redis.call('STRLEN', prefix .. member)
+    redis.call('UNLINK', prefix .. member)
+  end
+  redis.call('ZREMRANGEBYRANK', index, 0, excess - 1)
+  redis.call('DECRBY', nbytes, freed)
+  size = size - excess
+else
+  excess = 0
+end
+return {#fresh, n - #fresh, excess, size}
+"""
+"""KEYS: index, seq, bytes, counter, meta. ARGV: capacity, eviction limit, signature, record key
+prefix, n, then per record: worker_id, seq, member, value. Returns {new, duplicates, evicted, size}."""
+
+_READ = """#!lua flags=no-writes
+local prefix, stack, mode = ARGV[1], tonumber(ARGV[2]), ARGV[3]
+local out, size = {}, 0
+if mode == 'u' then
+  size = redis.call('ZCARD', KEYS[1])
+  if size == 0 then return out end
+end
+for i = 4, #ARGV do
+  local member = ARGV[i]
+  if mode == 'u' then
+    local rank = math.min(math.floor(tonumber(ARGV[i]) * size), size - 1)
+    member = redis.call('ZRANGE', KEYS[1], rank, rank)[1] or ''
+  end
+  out[#out + 1] = member
+  local found = 0
+  local episode, t = string.match(member, '^(.*):(%d+)$')
+  if episode then
+    t = tonumber(t)
+    for j = 0, math.min(stack - 1, t) do
+      local value = redis.pcall('GET', prefix .. episode .. ':' .. (t - j))
+      if type(value) == 'table' then value = '!' end  -- wrong key type: reads as a corrupt record
+      if not value then break end  -- evicted: an episode's held frames are a suffix of it
+      out[#out + 1] = value
+      found = found + 1
+    end
+  end
+  for j = found + 1, stack do out[#out + 1] = false end
+end
+return out
+"""
+"""KEYS: index. ARGV: record key prefix, stack, mode ('u': uniforms in [0, 1) follow, each mapped to
+rank floor(u * size) as store.uniform_ranks does; 'k': members follow). Returns per row: the member,
+then `stack` values newest first, nil past the frames held."""
+
+_SCRIPT_ROWS = 512
+"""Rows per script call, which bounds how long one call blocks the server (about 6 MB per 512)."""
+
+_SAMPLE_ROUNDS = 16
+"""Most draws made to replace rows whose record was corrupt; a draw that finds nothing valid stops early."""
+
+
+class RedisStore(ReplayStore):
+    """Replay store in a Redis server, shared by any number of writer and reader processes.
+
+    url: "redis://[:password@]host:port/db". Connection failures are retried `max_attempts` times
+    with exponential backoff (base `backoff_s`, capped at `max_backoff_s`), then raise
+    StoreUnavailableError; puts are safe to retry since they dedupe by seq. A Redis restart
+    without persistence loses the records; the store carries on with new ones.
+    """
+
+    def __init__(
+        self,
+        url: str,
+        run_id: str,
+        capacity: int,
+        *,
+        max_attempts: int = 5,
+        backoff_s: float = 0.05,
+        max_backoff_s: float = 2.0,
+        socket_timeout_s: float = 10.0,
+        connect_timeout_s: float = 2.0,
+        max_record_bytes: int = DEFAULT_MAX_RECORD_BYTES,
+    ):
+        self.capacity = check_capacity(capacity)
+        self.run_id = check_run_id(run_id)
+        if max_attempts < 1:
+            raise ValueError(f"max_attempts must be >= 1, got {max_attempts}")
+        self.max_attempts, self.backoff_s, self.max_backoff_s = max_attempts, backoff_s, max_backoff_s
+        self.max_record_bytes = max_record_bytes
+        self._rejected = 0
+        prefix = f"vgaifoso:{{{run_id}}}:"
+        self._prefix = prefix
+        self._record_prefix = prefix + "rec:"
+        self._keys = [prefix + name for name in ("index", "seq", "bytes", "counter", "meta")]
+        # Retries are done here, per store operation, not per command inside redis-py.
+        self._client = redis.Redis.from_url(
+            url, socket_timeout=socket_timeout_s, socket_connect_timeout=connect_timeout_s,
+            retry=Retry(NoBackoff(), 0), decode_responses=False,
+        )
+        kwargs = self._client.connection_pool.connection_kwargs
+        self.where = f"{kwargs.get('host', kwargs.get('path', '?'))}:{kwargs.get('port', '')}/{kwargs.get('db', 0)}"
+        self._put_script = self._client.register_script(_PUT)
+        self._read_script = self._client.register_script(_READ)
+        try:
+            self._call("connect", self._client.ping)
+        except BaseException:
+            self._client.close()
+            raise
+
+    # -- plumbing ---------------------------------------------------------------------------------
+
+    def _call(self, what: str, fn: Callable[[], T]) -> T:
+        """fn() with bounded retries on connection errors, Redis errors mapped to store errors."""
+        for attempt in range(self.max_attempts):
+            try:
+                return fn()
+            except AuthenticationError as err:
+                raise StoreAuthError(f"Redis at {self.where} refused the credentials in the URL: {err}") from None
+            except OutOfMemoryError as err:
+                raise StoreFullError(
+                    f"Redis at {self.where} is out of memory (maxmemory reached, noeviction) during {what}: "
+                    f"{err}; lower the replay capacity ({self.capacity} records) or raise maxmemory"
+                ) from None
+            except (redis.ConnectionError, redis.TimeoutError) as err:
+                last = err
+                if attempt + 1 < self.max_attempts:
+                    time.sleep(min(self.max_backoff_s, self.backoff_s * 2**attempt))
+        raise StoreUnavailableError(
+            f"cannot reach Redis at {self.where} ({what}, {self.max_attempts} attempts): {last}"
+        ) from None
+
+    @staticmethod
+    def _member(key: Key) -> str:
+        return f"{key[0]}:{int(key[1])}"
+
+    def _decode(self, value: bytes | None, episode_id: str, t: int) -> StepRecord | None:
+        """The record at (episode_id, t), None if absent; corrupt ones are counted and read as absent."""
+        if value is None:
+            return None
+        try:
+            rec = decode_record(value, self.max_record_bytes)
+        except RecordError:
+            self._rejected += 1
+            return None
+        if rec.run_id != self.run_id or rec.key != (episode_id, t):
+            self._rejected += 1  # a valid record under the wrong key is as useless as garbage
+            return None
+        return rec
+
+    # -- writes -----------------------------------------------------------------------------------
+
+    def put(self, records: Sequence[StepRecord]) -> int:
+        records = list(records)
+        check_batch(records, self.run_id)
+        if not records:
+            return 0
+        sig = signature(records[0])
+        args: list[Any] = []
+        for rec in records:
+            args += [rec.worker_id, rec.seq, self._member(rec.key), encode_record(rec, self.max_record_bytes)]
+        stored = 0
+        for start in range(0, len(records), _SCRIPT_ROWS):
+            chunk = args[4 * start: 4 * (start + _SCRIPT_ROWS)]
+            stored += self._run_put(sig, chunk)[0]
+        return stored
+
+    def _run_put(self, sig: str, rows: list[Any]) -> list[int]:
+        limit = max(len(rows) // 4, 1024)
+        head = [self.capacity, limit, sig, self._record_prefix, len(rows) // 4]
+        try:
+            result = self._call("put", lambda: self._put_script(keys=self._keys, args=head + rows))
+            while result[3] > self.capacity:  # capacity lowered since the last writer: evict the rest
+                result = self._call("evict", lambda: self._put_script(keys=self._keys, args=head[:4] + [0]))
+        except ResponseError as err:
+            text = str(err)
+            if text.startswith("VGAIFOSO_SHAPE"):
+                raise ValueError(text.removeprefix("VGAIFOSO_SHAPE ")) from None
+            if text.startswith("VGAIFOSO_EXISTS"):
+                raise ValueError(
+                    f"record {text.removeprefix('VGAIFOSO_EXISTS ')} already stored with another seq: "
+                    "episode ids must be unique"
+                ) from None
+            raise
+        return [int(x) for x in result]
+
+    def clear(self) -> None:
+        def wipe() -> None:
+            batch: list[bytes] = []
+            for key in self._client.scan_iter(match=self._prefix + "*", count=1000):
+                batch.append(key)
+                if len(batch) >= 1000:
+                    self._client.unlink(*batch)
+                    batch = []
+            if batch:
+                self._client.unlink(*batch)
+
+        self._call("clear", wipe)
+
+    # -- reads ------------------------------------------------------------------------------------
+
+    def size(self) -> int:
+        return int(self._call("size", lambda: self._client.zcard(self._keys[0])))
+
+    def bytes_used(self) -> int:
+        return int(self._call("bytes_used", lambda: self._client.get(self._keys[2])) or 0)
+
+    def latest_seq(self, worker_id: int) -> int | None:
+        value = self._call("latest_seq", lambda: self._client.hget(self._keys[1], str(int(worker_id))))
+        return None if value is None else int(value)
+
+    @property
+    def rejected_count(self) -> int:
+        return self._rejected
+
+    def _read(self, mode: str, items: list[str], stack: int) -> list[tuple[str, list[bytes | None]]]:
+        """(member, values newest first) per row, `_SCRIPT_ROWS` rows per script call."""
+        rows = []
+        for start in range(0, len(items), _SCRIPT_ROWS):
+            args = [self._record_prefix, stack, mode, *items[start:start + _SCRIPT_ROWS]]
+            flat = self._call("read", lambda: self._read_script(keys=self._keys[:1], args=args))
+            for i in range(0, len(flat), stack + 1):
+                rows.append((flat[i].decode("utf-8", "replace"), flat[i + 1:i + 1 + stack]))
+        return rows
+
+    def _chains(self, rows: list[tuple[str, list[bytes | None]]]) -> list[list[StepRecord] | None]:
+        """Per row, the held records newest first (None: the newest one is absent or corrupt)."""
+        chains: list[list[StepRecord] | None] = []
+        shape = None
+        for member, values in rows:
+            episode_id, _, t_text = member.rpartition(":")
+            chain: list[StepRecord] = []
+            if t_text.isdigit():
+                t = int(t_text)
+                for j, value in enumerate(values):
+                    rec = self._decode(value, episode_id, t - j)
+                    if rec is not None and shape is not None and (rec.frame.shape, rec.state.shape) != shape:
+                        self._rejected += 1  # cannot share a batch array with the others
+                        rec = None
+                    if rec is None:
+                        break
+                    shape = (rec.frame.shape, rec.state.shape)
+                    chain.append(rec)
+            chains.append(chain or None)
+        return chains
+
+    def _empty_shape(self) -> tuple[tuple[int, ...], int]:
+        sig = self._call("meta", lambda: self._client.hget(self._keys[4], "signature"))
+        if sig is None:
+            return (0, 0, 3), 0
+        frame, state_dim = sig.decode().split("|")
+        return tuple(int(x) for x in frame.split("x")), int(state_dim)
+
+    def _batch(self, chains: list[list[StepRecord]], stack: int) -> StackBatch:
+        frame_shape, state_dim = self._empty_shape() if not chains else ((0, 0, 3), 0)
+        return assemble(chains, stack, frame_shape, state_dim)
+
+    def sample_keys(self, n: int, rng: np.random.Generator) -> list[Key]:
+        check_sample_args(n, 1)
+        size = self.size()
+        if size == 0:
+            raise ValueError("cannot sample from an empty replay store")
+        ranks = uniform_ranks(rng.random(n), size)
+
+        def fetch() -> list[bytes]:
+            pipe = self._client.pipeline(transaction=False)
+            for rank in ranks:
+                pipe.zrange(self._keys[0], rank, rank)
+            return [found[0] if found else b"" for found in pipe.execute()]
+
+        keys = []
+        for member in self._call("sample_keys", fetch):
+            episode_id, _, t = member.decode("utf-8", "replace").rpartition(":")
+            if t.isdigit():
+                keys.append((episode_id, int(t)))
+        return keys
+
+    def sample_stacks(self, n: int, stack: int, rng: np.random.Generator) -> StackBatch:
+        check_sample_args(n, stack)
+        chains: list[list[StepRecord]] = []
+        for _ in range(_SAMPLE_ROUNDS):
+            rows = self._read("u", [repr(float(u)) for u in rng.random(n - len(chains))], stack)
+            if not rows:
+                if not chains:
+                    raise ValueError("cannot sample from an empty replay store")
+                break
+            valid = [chain for chain in self._chains(rows) if chain is not None]
+            chains += valid
+            if len(chains) == n or not valid:
+                break
+        return self._batch(chains, stack)
+
+    def get_stacks(self, keys: Sequence[Key], stack: int) -> StackBatch:
+        check_sample_args(1, stack)
+        rows = self._read("k", [self._member(key) for key in keys], stack)
+        return self._batch([chain for chain in self._chains(rows) if chain is not None], stack)
+
+    def get_records(self, keys: Sequence[Key]) -> list[StepRecord | None]:
+        keys = list(keys)
+        if not keys:
+            return []
+        names = [self._record_prefix + self._member(key) for key in keys]
+        values = self._call("get_records", lambda: self._client.mget(names))
+        return [self._decode(value, key[0], int(key[1])) for value, key in zip(values, keys)]
+
+    def close(self) -> None:
+        self._client.close()
+
+    def __repr__(self) -> str:
+        return f"RedisStore(redis://{self.where}, run_id={self.run_id!r}, capacity={self.capacity})"

@@ -1,0 +1,219 @@
+"""The replay store interface shared by the embedded and Redis backends, and the factory.
+
+Rollout workers `put` step records; learners sample (frame stack, state) batches. Each frame is
+stored once, keyed by (episode_id, t), and stacks are rebuilt on read from the same episode's
+frames t, t-1, ...: at an episode's start, or where older frames were already evicted, the oldest
+frame held is repeated (as `vgaifoso_core.frames.FrameStore` does in process). Both backends keep
+the same semantics so that one conformance suite tests them both (tests/services/).
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from abc import ABC, abstractmethod
+from collections.abc import Sequence
+from typing import NamedTuple
+from urllib.parse import urlsplit
+
+import numpy as np
+
+from .records import StepRecord
+
+Key = tuple[str, int]
+"""(episode_id, t): the address of one record."""
+
+RUN_ID_PATTERN = re.compile(r"[A-Za-z0-9_.\-]{1,128}")
+"""Run ids become part of store keys: no separators or glob characters."""
+
+
+class StoreError(RuntimeError):
+    """A replay store failure that the caller cannot fix by changing its arguments."""
+
+
+class StoreUnavailableError(StoreError):
+    """The store's server cannot be reached (after the configured retries)."""
+
+
+class StoreAuthError(StoreUnavailableError):
+    """The server refused the credentials (wrong or missing password)."""
+
+
+class StoreFullError(StoreError):
+    """The server refused a write for lack of memory; the store's capacity is too high for it."""
+
+
+class StackBatch(NamedTuple):
+    """Frame stacks with the states their newest frames show.
+
+    stacks: uint8 [n, stack, H, W, 3], oldest frame first; states: float64 [n, state_dim];
+    keys: the (episode_id, t) of each row's newest frame.
+    """
+
+    stacks: np.ndarray
+    states: np.ndarray
+    keys: list[Key]
+
+
+def check_run_id(run_id: str) -> str:
+    if not isinstance(run_id, str) or not RUN_ID_PATTERN.fullmatch(run_id):
+        raise ValueError(f"run_id must match {RUN_ID_PATTERN.pattern}, got {run_id!r}")
+    return run_id
+
+
+def check_capacity(capacity: int) -> int:
+    if isinstance(capacity, bool) or not isinstance(capacity, int) or capacity < 1:
+        raise ValueError(f"capacity must be a positive int (records), got {capacity!r}")
+    return capacity
+
+
+def signature(rec: StepRecord) -> str:
+    """Frame shape and state size, which every record of one store must share (stacks are arrays)."""
+    h, w, c = rec.frame.shape
+    return f"{h}x{w}x{c}|{rec.state.shape[0]}"
+
+
+def check_batch(records: Sequence[StepRecord], run_id: str) -> None:
+    """Reject batches that a store cannot hold consistently, before anything is written."""
+    latest: dict[int, int] = {}
+    keys: set[Key] = set()
+    first = signature(records[0]) if records else ""
+    for rec in records:
+        if not isinstance(rec, StepRecord):
+            raise TypeError(f"put takes StepRecords, got {type(rec).__name__}")
+        if rec.run_id != run_id:
+            raise ValueError(f"record of run {rec.run_id!r} put into the store of run {run_id!r}")
+        if rec.seq <= latest.get(rec.worker_id, -1):
+            raise ValueError(f"worker {rec.worker_id}: seq {rec.seq} after {latest[rec.worker_id]} in one batch")
+        latest[rec.worker_id] = rec.seq
+        if rec.key in keys:
+            raise ValueError(f"record {rec.key} twice in one batch")
+        keys.add(rec.key)
+        if signature(rec) != first:
+            raise ValueError(f"records of one batch differ in frame/state shape: {signature(rec)} vs {first}")
+
+
+def uniform_ranks(u: np.ndarray, size: int) -> list[int]:
+    """Ranks (0 = oldest held) from uniforms in [0, 1); computed the same way in the Redis script."""
+    return [min(math.floor(float(x) * size), size - 1) for x in u]
+
+
+def assemble(chains: list[list[StepRecord]], stack: int, frame_shape: tuple[int, ...], state_dim: int) -> StackBatch:
+    """StackBatch from per-row chains of records, newest first (t, t-1, ... of one episode, as far as
+    held); a chain shorter than `stack` repeats its last (oldest held) record."""
+    n = len(chains)
+    if n:
+        frame_shape, state_dim = chains[0][0].frame.shape, chains[0][0].state.shape[0]
+    stacks = np.empty((n, stack, *frame_shape), dtype=np.uint8)
+    states = np.empty((n, state_dim), dtype=np.float64)
+    for i, chain in enumerate(chains):
+        for j in range(stack):
+            stacks[i, stack - 1 - j] = chain[min(j, len(chain) - 1)].frame
+        states[i] = chain[0].state
+    return StackBatch(stacks, states, [chain[0].key for chain in chains])
+
+
+class ReplayStore(ABC):
+    """A bounded FIFO of step records, shared by writers (rollout workers) and readers (learners).
+
+    Writes are idempotent per worker: a record whose seq is not above the worker's latest stored
+    seq is a re-sent duplicate and is skipped, so a retried batch never doubles. The store evicts
+    its oldest records beyond `capacity` itself.
+    """
+
+    run_id: str
+    capacity: int
+
+    @abstractmethod
+    def put(self, records: Sequence[StepRecord]) -> int:
+        """Store a batch atomically; the number of records newly stored (duplicates not counted)."""
+
+    @abstractmethod
+    def size(self) -> int:
+        """Records held."""
+
+    def __len__(self) -> int:
+        return self.size()
+
+    @abstractmethod
+    def bytes_used(self) -> int:
+        """Bytes of the records held (encoded sizes for Redis; array bytes in process)."""
+
+    @abstractmethod
+    def latest_seq(self, worker_id: int) -> int | None:
+        """Highest seq stored from the worker (even if since evicted); None if none yet. A restarted
+        worker continues from this + 1."""
+
+    @property
+    @abstractmethod
+    def rejected_count(self) -> int:
+        """Records this reader refused as corrupt (they are skipped, never raised)."""
+
+    @abstractmethod
+    def sample_keys(self, n: int, rng: np.random.Generator) -> list[Key]:
+        """n keys drawn uniformly (with replacement) over the records held; ValueError when empty."""
+
+    @abstractmethod
+    def sample_stacks(self, n: int, stack: int, rng: np.random.Generator) -> StackBatch:
+        """n uniformly drawn frame stacks, read in one consistent snapshot; ValueError when empty.
+        Rows whose record is corrupt are redrawn; only a mostly corrupt store returns fewer rows."""
+
+    @abstractmethod
+    def get_stacks(self, keys: Sequence[Key], stack: int) -> StackBatch:
+        """Stacks ending at the given keys; keys no longer held (evicted) or corrupt are left out,
+        so compare `batch.keys` with what was asked."""
+
+    @abstractmethod
+    def get_records(self, keys: Sequence[Key]) -> list[StepRecord | None]:
+        """The records at the keys, None where not held or corrupt."""
+
+    @abstractmethod
+    def clear(self) -> None:
+        """Delete every record of this run (and its seq and size bookkeeping)."""
+
+    @abstractmethod
+    def close(self) -> None:
+        """Release connections; the data stays (except for the embedded store)."""
+
+    def __enter__(self) -> ReplayStore:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def check_sample_args(n: int, stack: int) -> None:
+    if n < 1 or stack < 1:
+        raise ValueError(f"n and stack must be >= 1, got n={n}, stack={stack}")
+
+
+def _redacted(spec: str) -> str:
+    """The spec with any password in it masked, for error messages."""
+    try:
+        parts = urlsplit(spec)
+    except ValueError:
+        return "<unparsable>"
+    if parts.password is None:
+        return spec
+    netloc = parts.netloc.replace(f":{parts.password}@", ":***@", 1)
+    return parts._replace(netloc=netloc).geturl()
+
+
+def open_store(spec: str | None, run_id: str, capacity: int, **options: object) -> ReplayStore:
+    """The store a run's config names: None or "embedded" (in process), or a Redis URL
+    "redis://[:password@]host:port/db" ("rediss://" for TLS); options go to RedisStore."""
+    if spec is None or spec == "embedded":
+        from .embedded import EmbeddedStore
+
+        if options:
+            raise ValueError(f"the embedded store takes no options, got {sorted(options)}")
+        return EmbeddedStore(capacity, run_id)
+    if isinstance(spec, str) and spec.startswith(("redis://", "rediss://")):
+        from .redis_store import RedisStore
+
+        return RedisStore(spec, run_id, capacity, **options)  # type: ignore[arg-type]
+    shown = _redacted(spec) if isinstance(spec, str) else repr(spec)
+    raise ValueError(
+        f"replay store spec {shown!r} not understood; use None or 'embedded' (in process), "
+        "or 'redis://[:password@]host:port/db' ('rediss://' for TLS)"
+    )
