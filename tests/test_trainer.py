@@ -25,8 +25,8 @@ def make_trainer(algo, ip_demos, out, expert_states=None, **changes):
 
 
 def weights(trainer) -> dict[str, torch.Tensor]:
-    out = {f"policy.{k}": v.clone() for k, v in trainer.learner.policy.net.state_dict().items()}
-    tree = trainer.reward_model.state_dict()
+    out = {f"policy.{k}": v.clone() for k, v in trainer.engine.learner.policy.net.state_dict().items()}
+    tree = trainer.engine.reward_model.state_dict()
     for part, state in tree.items():
         if isinstance(state, dict) and "network" in state:
             out.update({f"{part}.{k}": v.clone() for k, v in state["network"].items()})
@@ -68,7 +68,7 @@ class NaNReward(gym.Wrapper):
 def test_true_reward_never_reaches_an_imitator(algo, ip_demos, tmp_path):
     plain = make_trainer(algo, ip_demos, tmp_path / "plain")
     poisoned = make_trainer(algo, ip_demos, tmp_path / "nan")
-    for env in poisoned.collector.envs:
+    for env in poisoned.engine.collector.envs:
         env.env = NaNReward(env.env)
     for t in (plain, poisoned):
         for _ in range(2):

@@ -51,20 +51,15 @@ def _fmt_duration(seconds: float) -> str:
     return f"{seconds // 60}m{seconds % 60:02d}s"
 
 
-class ImitationTrainer:
-    """Runs one imitation run into `out_dir`; `run()` returns the summary it also writes."""
+class SerialEngine:
+    """Algorithm 1 in one process: the envs, the replay, the reward model and PPO side by side.
 
-    def __init__(self, cfg: TrainConfig, demo: DemoVideo, expert_states: ExpertStates | None, out_dir: Path,
-                 log: Callable[[str], None] | None = None):
+    The distributed engine (services/) offers the same four things: `iterate`, `policy`,
+    `env_steps` and the state-dict pair, so the loop around it is the same.
+    """
+
+    def __init__(self, cfg: TrainConfig, demo: DemoVideo, expert_states: ExpertStates | None, device: torch.device):
         self.cfg = cfg
-        self.out_dir = Path(out_dir)
-        self.log = log or (lambda line: print(line, file=sys.stderr, flush=True))
-        seed_everything(cfg.seed, cfg.torch_threads)
-        self.device = resolve_device(cfg.device)
-        self.demo = demo.first(cfg.num_demos)
-        self.expert_states = expert_states.first(cfg.num_demos) if expert_states is not None else None
-        self.info = RunInfo(self.demo.mean_return, random_return(cfg.env))
-
         envs = [PairedEnv(cfg.env, seed=cfg.seed + i, render=cfg.is_visual) for i in range(cfg.env.num_envs)]
         state_dim, action_dim = envs[0].state_dim, envs[0].action_dim
         self.replay = None
@@ -73,21 +68,23 @@ class ImitationTrainer:
             capacity = max(cfg.observer.fifo_capacity, 2 * cfg.batch_steps + cfg.env.num_envs)
             self.replay = PairedReplay(capacity, envs[0].frame_shape, state_dim)
         self.collector = RolloutCollector(envs, self.replay, seed=cfg.seed)
-        self.learner = PPOLearner(state_dim, action_dim, cfg.ppo, cfg.env.num_envs, self.device)
+        self.learner = PPOLearner(state_dim, action_dim, cfg.ppo, cfg.env.num_envs, device)
         # Acting happens on the CPU beside the envs; the learner's weights are copied over after each update.
-        self.acting = self.learner.policy if self.device.type == "cpu" else Policy(state_dim, action_dim, cfg.ppo)
+        self.acting = self.learner.policy if device.type == "cpu" else Policy(state_dim, action_dim, cfg.ppo)
         self.rng = np.random.default_rng(cfg.seed)
         self.generator = torch.Generator().manual_seed(cfg.seed)
-        self.reward_model = make_reward_model(cfg, state_dim, self.demo, self.replay, self.expert_states, self.device, self.rng)
-        self.iteration = 0
-        self.best_normalized = -math.inf
-        self.last_eval: dict[str, float] = {}
-        self.start_time = time.time()
-        self.elapsed_before = 0.0
+        self.reward_model = make_reward_model(cfg, state_dim, demo, self.replay, expert_states, device, self.rng)
 
-    # -- one iteration ---------------------------------------------------------------------------
+    @property
+    def policy(self) -> Policy:
+        """The acting policy (CPU), for evaluation and videos."""
+        return self.acting
 
-    def _iteration(self) -> dict[str, float]:
+    @property
+    def env_steps(self) -> int:
+        return self.collector.total_steps
+
+    def iterate(self, iteration: int) -> dict[str, float]:
         cfg = self.cfg
         t0 = time.perf_counter()
         rollout = self.collector.collect(self.acting, cfg.ppo.rollout_steps, self.generator)
@@ -97,25 +94,78 @@ class ImitationTrainer:
         rewards = np.asarray(self.reward_model.rewards(rollout.transitions), dtype=np.float64)
         rewards = rewards.reshape(cfg.ppo.rollout_steps, cfg.env.num_envs)
         t3 = time.perf_counter()
-        if self.iteration >= cfg.discriminator.warmup_iterations:
-            progress = self.iteration / cfg.num_iterations
+        if iteration >= cfg.discriminator.warmup_iterations:
+            progress = iteration / cfg.num_iterations
             metrics.update({f"ppo_{k}": v for k, v in self.learner.update(rollout.batch, rewards, progress, self.generator).items()})
             if self.acting is not self.learner.policy:
                 self.acting.load_weights(self.learner.policy.weights())
         t4 = time.perf_counter()
+        metrics.update(rollout_metrics(rollout.finished_episodes, rollout.frames_rendered, rewards))
+        metrics.update({"time_rollout_s": t1 - t0, "time_render_s": rollout.render_seconds,
+                        "time_reward_model_update_s": t2 - t1, "time_reward_s": t3 - t2, "time_ppo_s": t4 - t3})
+        return metrics
+
+    def state_dict(self) -> dict:
+        return {"learner": self.learner.state_dict(), "reward_model": self.reward_model.state_dict(),
+                "numpy_rng": self.rng.bit_generator.state, "torch_generator": self.generator.get_state(),
+                "env_steps": self.collector.total_steps}
+
+    def load_state_dict(self, tree: dict) -> None:
+        self.learner.load_state_dict(tree["learner"])
+        if self.acting is not self.learner.policy:
+            self.acting.load_weights(self.learner.policy.weights())
+        self.reward_model.load_state_dict(tree["reward_model"])
+        self.rng.bit_generator.state = tree["numpy_rng"]
+        self.generator.set_state(tree["torch_generator"])
+        self.collector.total_steps = int(tree["env_steps"])
+
+    def close(self) -> None:
+        self.collector.close()
+
+
+def rollout_metrics(finished_episodes: list[tuple[float, int]], frames_rendered: int, rewards: np.ndarray) -> dict[str, float]:
+    """Per-iteration monitoring of the rollout. The training episodes' true return is shown, never learned from."""
+    out = {"frames_rendered": frames_rendered, "imitation_reward_mean": float(np.mean(rewards))}
+    if finished_episodes:
+        out["train_episode_true_return"] = float(np.mean([r for r, _ in finished_episodes]))
+        out["train_episode_length"] = float(np.mean([n for _, n in finished_episodes]))
+    return out
+
+
+class ImitationTrainer:
+    """Runs one imitation run into `out_dir`: the engine iterates, this loop evaluates, logs,
+    checkpoints and stops. `run()` returns the summary it also writes."""
+
+    def __init__(self, cfg: TrainConfig, demo: DemoVideo, expert_states: ExpertStates | None, out_dir: Path,
+                 log: Callable[[str], None] | None = None, engine_factory: Callable[..., SerialEngine] | None = None,
+                 listeners: list[Callable[[dict], None]] | None = None):
+        self.cfg = cfg
+        self.out_dir = Path(out_dir)
+        self.log = log or (lambda line: print(line, file=sys.stderr, flush=True))
+        seed_everything(cfg.seed, cfg.torch_threads)
+        self.device = resolve_device(cfg.device)
+        self.demo = demo.first(cfg.num_demos)
+        self.expert_states = expert_states.first(cfg.num_demos) if expert_states is not None else None
+        self.info = RunInfo(self.demo.mean_return, random_return(cfg.env))
+        self.engine = (engine_factory or SerialEngine)(cfg, self.demo, self.expert_states, self.device)
+        self.listeners = list(listeners or [])  # e.g. a metrics exporter: called with each iteration's metrics
+        self.iteration = 0
+        self.best_normalized = -math.inf
+        self.last_eval: dict[str, float] = {}
+        self.start_time = time.time()
+        self.elapsed_before = 0.0
+
+    @property
+    def acting(self) -> Policy:
+        return self.engine.policy
+
+    # -- one iteration ---------------------------------------------------------------------------
+
+    def _iteration(self) -> dict[str, float]:
+        cfg = self.cfg
+        metrics = self.engine.iterate(self.iteration)
         self.iteration += 1
-        metrics.update({
-            "iteration": self.iteration,
-            "env_steps": self.collector.total_steps,
-            "frames_rendered": rollout.frames_rendered,
-            "imitation_reward_mean": float(rewards.mean()),
-            "time_rollout_s": t1 - t0, "time_render_s": rollout.render_seconds, "time_reward_model_update_s": t2 - t1,
-            "time_reward_s": t3 - t2, "time_ppo_s": t4 - t3,
-        })
-        if rollout.finished_episodes:
-            # Monitoring only: the true return of the training episodes; no learner reads it.
-            metrics["train_episode_true_return"] = float(np.mean([r for r, _ in rollout.finished_episodes]))
-            metrics["train_episode_length"] = float(np.mean([n for _, n in rollout.finished_episodes]))
+        metrics.update({"iteration": self.iteration, "env_steps": self.engine.env_steps})
         if self.iteration % cfg.eval_every == 0 or self.iteration == cfg.num_iterations:
             t5 = time.perf_counter()
             metrics.update(self.evaluate(cfg.eval_episodes, seed=100_000 + self.iteration))
@@ -145,6 +195,8 @@ class ImitationTrainer:
                 metrics["wall_time_s"] = self.elapsed_before + time.time() - self.start_time
                 metrics_file.write(json.dumps(metrics) + "\n")
                 metrics_file.flush()
+                for listener in self.listeners:
+                    listener(metrics)
                 self._progress(metrics)
                 if self.iteration % cfg.checkpoint_every == 0:
                     self.save()
@@ -157,14 +209,14 @@ class ImitationTrainer:
                         break
         self.save()
         summary = {
-            "algo": cfg.algo, "env": cfg.env.id, "seed": cfg.seed, "env_steps": self.collector.total_steps,
+            "algo": cfg.algo, "env": cfg.env.id, "seed": cfg.seed, "env_steps": self.engine.env_steps,
             "iterations": self.iteration, "stopped_early": stopped_early,
             "wall_time_s": self.elapsed_before + time.time() - self.start_time,
             "demonstrator_return": self.info.demonstrator_return, "random_return": self.info.random_return,
             "num_demos": self.demo.num_episodes, **self.last_eval,
         }
         (self.out_dir / SUMMARY_FILE).write_text(json.dumps(summary, indent=2) + "\n")
-        self.collector.close()
+        self.engine.close()
         return summary
 
     def _progress(self, m: dict[str, float]) -> None:
@@ -189,26 +241,16 @@ class ImitationTrainer:
         save_checkpoint(self.out_dir / CHECKPOINT_FILE, {
             "config": config_mod.to_dict(self.cfg),
             "iteration": self.iteration,
-            "env_steps": self.collector.total_steps,
             "wall_time_s": self.elapsed_before + time.time() - self.start_time,
-            "learner": self.learner.state_dict(),
-            "reward_model": self.reward_model.state_dict(),
-            "numpy_rng": self.rng.bit_generator.state,
-            "torch_generator": self.generator.get_state(),
+            "engine": self.engine.state_dict(),
             "run_info": {"demonstrator_return": self.info.demonstrator_return, "random_return": self.info.random_return},
         })
-        save_policy(self.out_dir / POLICY_FILE, self.learner.policy, self.cfg, self.info, self.collector.total_steps)
+        save_policy(self.out_dir / POLICY_FILE, self.engine.policy, self.cfg, self.info, self.engine.env_steps)
 
     def restore(self, tree: dict) -> None:
         self.iteration = int(tree["iteration"])
-        self.collector.total_steps = int(tree["env_steps"])
         self.elapsed_before = float(tree["wall_time_s"])
-        self.learner.load_state_dict(tree["learner"])
-        if self.acting is not self.learner.policy:
-            self.acting.load_weights(self.learner.policy.weights())
-        self.reward_model.load_state_dict(tree["reward_model"])
-        self.rng.bit_generator.state = tree["numpy_rng"]
-        self.generator.set_state(tree["torch_generator"])
+        self.engine.load_state_dict(tree["engine"])
 
 
 def save_policy(path: Path, policy: Policy, cfg: TrainConfig, info: RunInfo, env_steps: int) -> None:

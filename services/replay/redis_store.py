@@ -139,9 +139,10 @@ class RedisStore(ReplayStore):
     """Replay store in a Redis server, shared by any number of writer and reader processes.
 
     url: "redis://[:password@]host:port/db". Connection failures are retried `max_attempts` times
-    with exponential backoff (base `backoff_s`, capped at `max_backoff_s`), then raise
-    StoreUnavailableError; puts are safe to retry since they dedupe by seq. A Redis restart
-    without persistence loses the records; the store carries on with new ones.
+    with exponential backoff (base `backoff_s`, capped at `max_backoff_s`; about 5 s in all by
+    default, enough for a restarting server), then raise StoreUnavailableError. Puts are safe to
+    retry since they dedupe by seq. A Redis restart without persistence loses the records; the
+    store carries on with new ones. Not picklable: open one per process (e.g. per Ray actor).
     """
 
     def __init__(
@@ -150,7 +151,7 @@ class RedisStore(ReplayStore):
         run_id: str,
         capacity: int,
         *,
-        max_attempts: int = 5,
+        max_attempts: int = 8,
         backoff_s: float = 0.05,
         max_backoff_s: float = 2.0,
         socket_timeout_s: float = 10.0,

@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import threading
+
 import numpy as np
 import pytest
 from replay_fixtures import make_store, redis_launcher, redis_server  # noqa: F401  (pytest fixtures)
 from replay_helpers import expected_stack, fresh_run_id, interleaved, step_record
 
-from services.replay import EmbeddedStore, RedisStore, StepRecord
+from services.replay import EmbeddedStore, RedisStore, StepRecord, encode_record
 
 
 def held_records(store, records: list[StepRecord]) -> dict:
@@ -182,6 +184,34 @@ def test_bytes_used_grows_and_shrinks(make_store):
     assert sizes[3] > sizes[4] > sizes[5] and len(store) == 3
     store.clear()
     assert (store.bytes_used(), len(store), store.latest_seq(0)) == (0, 0, None)
+
+
+def test_concurrent_writers_keep_the_store_consistent(make_store):
+    """Three writer threads (for Redis, three clients) filling past capacity: bound and bookkeeping hold."""
+    first = make_store(150)
+    stores = [first] if isinstance(first, EmbeddedStore) else [first] + [make_store(150, first.run_id) for _ in range(2)]
+    records = interleaved(first.run_id, 360, workers=3)
+    by_worker = [[r for r in records if r.worker_id == w] for w in range(3)]
+
+    def write(w: int) -> None:
+        store = stores[w % len(stores)]
+        for start in range(0, len(by_worker[w]), 10):
+            store.put(by_worker[w][start:start + 10])
+
+    threads = [threading.Thread(target=write, args=(w,)) for w in range(3)]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join()
+    assert len(first) == 150
+    assert [first.latest_seq(w) for w in range(3)] == [119, 119, 119]
+    held = held_records(first, records)
+    assert len(held) == 150
+    if isinstance(first, RedisStore):
+        assert first.bytes_used() == sum(len(encode_record(r)) for r in held.values())
+    batch = first.get_stacks(list(held), 3)
+    for i, key in enumerate(batch.keys):
+        np.testing.assert_array_equal(batch.stacks[i], expected_stack(held, key, 3))
 
 
 def test_backends_agree_on_samples(redis_server):

@@ -156,3 +156,20 @@ def test_survives_a_server_restart(redis_launcher):
     finally:
         store.close()
         server.stop()
+
+
+def test_restart_with_append_only_file_keeps_records(redis_launcher):
+    server = redis_launcher.start(appendonly=True)
+    store = RedisStore(server.url, fresh_run_id(), 100)
+    try:
+        records = interleaved(store.run_id, 30)
+        store.put(records[:20])
+        used = store.bytes_used()
+        server.restart()
+        assert (len(store), store.bytes_used()) == (20, used)
+        assert store.latest_seq(1) == max(r.seq for r in records[:20] if r.worker_id == 1)
+        assert store.put(records[:25]) == 5  # the first 20 are known duplicates even after the restart
+        assert len(store.sample_stacks(8, 3, np.random.default_rng(0)).keys) == 8
+    finally:
+        store.close()
+        server.stop()

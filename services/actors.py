@@ -1,0 +1,150 @@
+"""Thin Ray actors around the plain roles, and the replay store as every process opens it.
+
+Each actor holds one role object and forwards calls to it; all logic lives in the roles. Rollout
+workers are restarted by Ray when they die (`max_restarts=-1`); the coordinator notices the failed
+call, counts the restart, and asks the new incarnation again.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import ray
+
+from .learners import PolicyLearner, RewardLearner
+from .replay.embedded import EmbeddedStore
+from .replay.store import ReplayStore, open_store
+from .rollout_worker import RolloutWorker
+
+# What every Ray process must see before it imports MuJoCo (DESIGN.md section 3).
+FORWARDED_ENV = ("MUJOCO_GL", "PYOPENGL_PLATFORM", "VGAIFOSO_CACHE", "VGAIFOSO_EXPERTS")
+
+
+def runtime_env() -> dict[str, Any]:
+    return {"env_vars": {k: os.environ[k] for k in FORWARDED_ENV if k in os.environ}}
+
+
+@ray.remote(num_cpus=0)
+class ReplayActor:
+    """The embedded store, in one actor, so workers and learners in other processes share it."""
+
+    def __init__(self, capacity: int, run_id: str):
+        self.store = EmbeddedStore(capacity, run_id)
+
+    def call(self, method: str, *args: Any) -> Any:
+        return getattr(self.store, method)(*args)
+
+    def rejected(self) -> int:
+        return self.store.rejected_count
+
+    def sample(self, method: str, n: int, seed: int, *args: Any) -> Any:
+        """Sampling with a generator made here: a generator sent over would be a copy whose draws
+        the caller never sees, so every call would repeat the same sample."""
+        return getattr(self.store, method)(n, *args, np.random.default_rng(seed))
+
+
+class RemoteStore:
+    """The `ReplayStore` methods the roles use, forwarded to a `ReplayActor`."""
+
+    def __init__(self, handle: Any):
+        self._handle = handle
+
+    def _call(self, method: str, *args: Any) -> Any:
+        return ray.get(self._handle.call.remote(method, *args))
+
+    def put(self, records) -> int:
+        return self._call("put", list(records))
+
+    def size(self) -> int:
+        return self._call("size")
+
+    def __len__(self) -> int:
+        return self.size()
+
+    def bytes_used(self) -> int:
+        return self._call("bytes_used")
+
+    def latest_seq(self, worker_id: int) -> int | None:
+        return self._call("latest_seq", worker_id)
+
+    @property
+    def rejected_count(self) -> int:
+        return ray.get(self._handle.rejected.remote())
+
+    def sample_keys(self, n, rng: np.random.Generator):
+        return ray.get(self._handle.sample.remote("sample_keys", n, int(rng.integers(2**63))))
+
+    def sample_stacks(self, n, stack, rng: np.random.Generator):
+        return ray.get(self._handle.sample.remote("sample_stacks", n, int(rng.integers(2**63)), stack))
+
+    def get_stacks(self, keys, stack):
+        return self._call("get_stacks", list(keys), stack)
+
+    def close(self) -> None:
+        pass
+
+
+@dataclass(frozen=True)
+class StoreSpec:
+    """How a process reaches the run's replay store: a Redis URL, or the handle of the ReplayActor."""
+
+    url: str | None
+    run_id: str
+    capacity: int
+    actor: Any = None
+
+    def open(self) -> ReplayStore | RemoteStore:
+        if self.url is None:
+            return RemoteStore(self.actor)
+        return open_store(self.url, self.run_id, self.capacity)
+
+
+@ray.remote(max_restarts=-1, max_task_retries=0)
+class RolloutWorkerActor:
+    def __init__(self, worker_id: int, cfg, store: StoreSpec, run_id: str, seed: int):
+        self.worker = RolloutWorker(worker_id, cfg, store.open() if cfg.is_visual else None, run_id, seed)
+
+    def spaces(self) -> tuple[int, int]:
+        return self.worker.env_spaces
+
+    def collect(self, steps: int, weights):
+        return self.worker.collect(steps, weights)
+
+    def pid(self) -> int:
+        return os.getpid()
+
+
+@ray.remote
+class RewardLearnerActor:
+    def __init__(self, cfg, state_dim: int, demo, expert_states, store: StoreSpec, seed: int):
+        self.role = RewardLearner(cfg, state_dim, demo, expert_states, store.open, seed)
+
+    def update_and_reward(self, batch):
+        return self.role.update_and_reward(batch)
+
+    def state_dict(self):
+        return self.role.state_dict()
+
+    def load_state_dict(self, state) -> None:
+        self.role.load_state_dict(state)
+
+
+@ray.remote
+class PolicyLearnerActor:
+    def __init__(self, cfg, state_dim: int, action_dim: int, num_envs: int, seed: int):
+        self.role = PolicyLearner(cfg, state_dim, action_dim, num_envs, seed)
+
+    def weights(self):
+        return self.role.weights()
+
+    def update(self, batch, rewards, progress: float):
+        return self.role.update(batch, rewards, progress)
+
+    def state_dict(self):
+        return self.role.state_dict()
+
+    def load_state_dict(self, state) -> None:
+        self.role.load_state_dict(state)

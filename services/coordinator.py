@@ -1,0 +1,191 @@
+"""The distributed engine: Ray rollout workers, the replay store, learner actors, weight broadcast.
+
+Per iteration: the policy learner's weights (version v) go out with one `ray.put` to every worker;
+each worker steps its envs, writes (state, frame) records to the store and returns its PPO share;
+the reward learner trains on the store (observer, then discriminator) and rewards the batch; the
+policy learner runs PPO and returns version v+1. It offers the `SerialEngine` interface, so
+`ImitationTrainer`'s loop (evaluation, logs, checkpoints, stopping) is the same in both modes.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+import uuid
+from dataclasses import dataclass, replace
+
+import numpy as np
+import ray
+import torch
+
+from vgaifoso_core.config import TrainConfig
+from vgaifoso_core.demos import DemoVideo, ExpertStates
+from vgaifoso_core.ppo import Policy, PPOBatch
+from vgaifoso_core.trainer import rollout_metrics
+
+from .actors import (PolicyLearnerActor, ReplayActor, RewardLearnerActor, RolloutWorkerActor, StoreSpec,
+                     runtime_env)
+from .learners import TransitionBatch
+from .rollout_worker import WorkerBatch
+
+
+@dataclass(frozen=True)
+class RuntimeOptions:
+    """Where and how wide the run is; apart from TrainConfig because it does not change the algorithm."""
+
+    # Ray address to join (None: start a local Ray).
+    address: str | None = None
+    # Replay store: None for the embedded store (in a Ray actor), or a redis:// URL.
+    replay: str | None = None
+    # Rollout worker actors.
+    workers: int = 2
+    # Envs per worker (all workers together step workers * envs_per_worker envs).
+    envs_per_worker: int = 2
+    # Run id: namespaces the replay store's keys.
+    run_id: str = ""
+
+    def __post_init__(self) -> None:
+        if self.workers < 1 or self.envs_per_worker < 1:
+            raise ValueError("--workers and --envs-per-worker must be at least 1")
+
+
+def ensure_ray(address: str | None) -> bool:
+    """Join or start Ray; returns whether this call started it (then `close` shuts it down)."""
+    if ray.is_initialized():
+        return False
+    ray.init(address=address, runtime_env=runtime_env(), include_dashboard=False,
+             log_to_driver=True, configure_logging=False)
+    return True
+
+
+def _gpus_per_learner() -> float:
+    gpus = ray.cluster_resources().get("GPU", 0)
+    return 0.5 if gpus >= 1 else 0.0
+
+
+class RayEngine:
+    """Algorithm 1 spread over Ray actors; same interface as `vgaifoso_core.trainer.SerialEngine`."""
+
+    def __init__(self, cfg: TrainConfig, demo: DemoVideo, expert_states: ExpertStates | None, device: torch.device,
+                 runtime: RuntimeOptions, log=None):
+        self.log = log or (lambda line: print(line, file=sys.stderr, flush=True))
+        self.runtime = runtime
+        self.started_ray = ensure_ray(runtime.address)
+        self.run_id = runtime.run_id or uuid.uuid4().hex[:12]
+        worker_cfg = replace(cfg, env=replace(cfg.env, num_envs=runtime.envs_per_worker))
+        self.cfg = replace(cfg, env=replace(cfg.env, num_envs=runtime.workers * runtime.envs_per_worker))
+        # Capacity: the observer's FIFO, and always two iterations of every worker's records.
+        capacity = max(cfg.observer.fifo_capacity, 2 * self.cfg.batch_steps + 2 * self.cfg.env.num_envs)
+        self._replay_actor = None
+        if runtime.replay is None and cfg.is_visual:
+            self._replay_actor = ReplayActor.remote(capacity, self.run_id)
+        self.store = StoreSpec(runtime.replay, self.run_id, capacity, self._replay_actor)
+        self.workers = [RolloutWorkerActor.remote(i, worker_cfg, self.store, self.run_id, cfg.seed + 1000 * i)
+                        for i in range(runtime.workers)]
+        self.state_dim, self.action_dim = ray.get(self.workers[0].spaces.remote())
+        gpus = _gpus_per_learner()
+        self.policy_learner = PolicyLearnerActor.options(num_gpus=gpus).remote(
+            self.cfg, self.state_dim, self.action_dim, self.cfg.env.num_envs, cfg.seed)
+        self.reward_learner = RewardLearnerActor.options(num_gpus=gpus).remote(
+            self.cfg, self.state_dim, demo, expert_states, self.store, cfg.seed + 7)
+        self.weights = ray.get(self.policy_learner.weights.remote())
+        self.acting = Policy(self.state_dim, self.action_dim, cfg.ppo)
+        self.acting.load_weights(self.weights)
+        self.total_steps = 0
+        self.actor_restarts = 0
+        self.worker_lag: dict[int, int] = {}
+
+    @property
+    def policy(self) -> Policy:
+        return self.acting
+
+    @property
+    def env_steps(self) -> int:
+        return self.total_steps
+
+    def _collect(self, weights_ref) -> list[WorkerBatch]:
+        steps = self.cfg.ppo.rollout_steps
+        pending = {i: w.collect.remote(steps, weights_ref) for i, w in enumerate(self.workers)}
+        out: dict[int, WorkerBatch] = {}
+        while pending:
+            i, ref = pending.popitem()
+            try:
+                out[i] = ray.get(ref)
+            except (ray.exceptions.RayActorError, ray.exceptions.ActorUnavailableError) as exc:
+                # Ray restarts the worker; its partial batch never reached the store (records are put at
+                # the end of a collection), so nothing half-written is left behind. Ask the new one.
+                self.actor_restarts += 1
+                self.log(f"rollout worker {i} died ({type(exc).__name__}); retrying on its restarted actor")
+                time.sleep(0.5)
+                pending[i] = self.workers[i].collect.remote(steps, weights_ref)
+        return [out[i] for i in range(len(self.workers))]
+
+    def iterate(self, iteration: int) -> dict[str, float]:
+        cfg = self.cfg
+        t0 = time.perf_counter()
+        weights_ref = ray.put(self.weights)  # one copy in the object store, read by every worker
+        parts = self._collect(weights_ref)
+        t1 = time.perf_counter()
+        batch, transitions = assemble(parts)
+        rewards, metrics = ray.get(self.reward_learner.update_and_reward.remote(transitions))
+        rewards = rewards.reshape(batch.states.shape[0], batch.states.shape[1])
+        t2 = time.perf_counter()
+        if iteration >= cfg.discriminator.warmup_iterations:
+            ppo_metrics, self.weights = ray.get(
+                self.policy_learner.update.remote(batch, rewards, iteration / cfg.num_iterations))
+            self.acting.load_weights(self.weights)
+            metrics.update({f"ppo_{k}": v for k, v in ppo_metrics.items()})
+        t3 = time.perf_counter()
+        self.total_steps += batch.states.shape[0] * batch.states.shape[1]
+        self.worker_lag = {p.worker_id: self.weights.version - p.policy_version for p in parts}
+        finished = [ep for p in parts for ep in p.finished_episodes]
+        metrics.update(rollout_metrics(finished, sum(p.frames_rendered for p in parts), rewards))
+        metrics.update({
+            "time_rollout_s": t1 - t0, "time_render_s": max(p.render_seconds for p in parts),
+            "time_reward_model_update_s": t2 - t1, "time_ppo_s": t3 - t2,
+            "policy_version": self.weights.version, "actor_restarts": self.actor_restarts,
+            "records_written": sum(p.records_written for p in parts),
+            **{f"worker_{w}_version_lag": lag for w, lag in self.worker_lag.items()},
+        })
+        return metrics
+
+    def state_dict(self) -> dict:
+        return {"policy_learner": ray.get(self.policy_learner.state_dict.remote()),
+                "reward_learner": ray.get(self.reward_learner.state_dict.remote()),
+                "env_steps": self.total_steps, "actor_restarts": self.actor_restarts}
+
+    def load_state_dict(self, tree: dict) -> None:
+        ray.get(self.policy_learner.load_state_dict.remote(tree["policy_learner"]))
+        ray.get(self.reward_learner.load_state_dict.remote(tree["reward_learner"]))
+        self.weights = ray.get(self.policy_learner.weights.remote())
+        self.acting.load_weights(self.weights)
+        self.total_steps = int(tree["env_steps"])
+        self.actor_restarts = int(tree["actor_restarts"])
+
+    def close(self) -> None:
+        for actor in [*self.workers, self.policy_learner, self.reward_learner, self._replay_actor]:
+            if actor is not None:
+                ray.kill(actor)
+        if self.started_ray:
+            ray.shutdown()
+
+
+def assemble(parts: list[WorkerBatch]) -> tuple[PPOBatch, TransitionBatch]:
+    """Workers' [T, K] shares side by side as one [T, W*K] batch; transitions flattened row-major."""
+    cat = lambda name: np.concatenate([getattr(p, name) for p in parts], axis=1)  # noqa: E731
+    batch = PPOBatch(cat("states"), cat("next_states"), cat("actions"), cat("log_probs"), cat("values"),
+                     cat("terminated"), cat("truncated"))
+    steps, n = batch.states.shape[:2]
+    keys_t = keys_t1 = None
+    if parts[0].keys_t is not None:
+        # each worker's keys are row-major over (t, its k); the batch's are row-major over (t, all envs)
+        keys_t, keys_t1 = [], []
+        widths = [p.states.shape[1] for p in parts]
+        for t in range(steps):
+            for p, k_n in zip(parts, widths):
+                keys_t += p.keys_t[t * k_n:(t + 1) * k_n]
+                keys_t1 += p.keys_t1[t * k_n:(t + 1) * k_n]
+    transitions = TransitionBatch(
+        states=batch.states.reshape(steps * n, -1), next_states=batch.next_states.reshape(steps * n, -1),
+        time_index=cat("time_index").reshape(-1), keys_t=keys_t, keys_t1=keys_t1)
+    return batch, transitions

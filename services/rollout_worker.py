@@ -1,0 +1,144 @@
+"""A rollout worker: K envs stepped with the newest policy it was sent, records written to the store.
+
+The plain class runs the core's `RolloutCollector` (which keeps frames in a small local FIFO to pair
+them with their states) and turns each step into a `StepRecord` keyed by (episode_id, t), written to
+the replay store in one pipelined put per collection. The Ray actor in `services/actors.py` is a
+thin wrapper around it. What goes back to the coordinator is the PPO part of the batch and the
+record keys of each transition: never the env's reward (only finished episodes' true returns,
+for monitoring).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from vgaifoso_core.config import TrainConfig
+from vgaifoso_core.envs import PairedEnv
+from vgaifoso_core.ppo import Policy, PolicyWeights
+from vgaifoso_core.replay import PairedReplay
+from vgaifoso_core.rollout import RolloutCollector
+from vgaifoso_core.seeding import seed_everything
+
+from .replay.records import StepRecord
+from .replay.store import Key, ReplayStore
+
+
+@dataclass
+class WorkerBatch:
+    """One worker's share of an iteration, [T, K] arrays (K envs), plus record keys per transition."""
+
+    worker_id: int
+    policy_version: int
+    states: np.ndarray
+    next_states: np.ndarray
+    actions: np.ndarray
+    log_probs: np.ndarray
+    values: np.ndarray
+    terminated: np.ndarray
+    truncated: np.ndarray
+    time_index: np.ndarray  # [T, K] steps into the episode at s_{t+1}
+    keys_t: list[Key] | None  # [T*K] row-major (t, k): the record showing s_t (visual algorithms)
+    keys_t1: list[Key] | None  # the record showing s_{t+1}
+    finished_episodes: list[tuple[float, int]] = field(default_factory=list)
+    frames_rendered: int = 0
+    render_seconds: float = 0.0
+    records_written: int = 0
+    last_seq: int = -1
+
+
+class RolloutWorker:
+    """Steps `cfg.env.num_envs` envs; writes (state, frame) records when the algorithm needs frames."""
+
+    def __init__(self, worker_id: int, cfg: TrainConfig, store: ReplayStore | None, run_id: str, seed: int):
+        seed_everything(seed, cfg.torch_threads)
+        self.worker_id = worker_id
+        self.cfg = cfg
+        self.run_id = run_id
+        self.store = store if cfg.is_visual else None
+        envs = [PairedEnv(cfg.env, seed=seed + i, render=cfg.is_visual) for i in range(cfg.env.num_envs)]
+        # Frames wait here only until the collection is written out: twice a batch always fits.
+        self._local = PairedReplay(2 * cfg.ppo.rollout_steps * cfg.env.num_envs + 2 * cfg.env.num_envs,
+                                   envs[0].frame_shape, envs[0].state_dim) if cfg.is_visual else None
+        self.collector = RolloutCollector(envs, self._local, seed=seed)
+        self.policy = Policy(envs[0].state_dim, envs[0].action_dim, cfg.ppo)
+        self.generator = torch.Generator().manual_seed(seed)
+        # Episode ids carry the seq of their reset record, so a restarted worker never reuses one;
+        # the seq continues from what the store already holds of this worker (a retried put is a no-op).
+        self._episode_name = [""] * len(envs)
+        last = self.store.latest_seq(worker_id) if self.store is not None else None
+        self._seq = -1 if last is None else last
+        self.stale_weights_dropped = 0
+
+    @property
+    def env_spaces(self) -> tuple[int, int]:
+        return self.collector.state_dim, self.collector.action_dim
+
+    def set_weights(self, weights: PolicyWeights) -> bool:
+        """Adopt weights newer than the ones held; stale ones are dropped and counted."""
+        if self.policy.version != 0 and weights.version <= self.policy.version:
+            self.stale_weights_dropped += 1
+            return False
+        return self.policy.load_weights(weights)
+
+    def collect(self, steps: int, weights: PolicyWeights | None = None) -> WorkerBatch:
+        if weights is not None:
+            self.set_weights(weights)
+        rollout = self.collector.collect(self.policy, steps, self.generator)
+        b = rollout.batch
+        n_envs = b.states.shape[1]
+        keys_t: list[Key] | None = None
+        keys_t1: list[Key] | None = None
+        written = 0
+        if self._local is not None:
+            keys_t, keys_t1, records = self._records(rollout, n_envs)
+            written = self.store.put(records) if records else 0
+        return WorkerBatch(
+            worker_id=self.worker_id, policy_version=self.policy.version,
+            states=b.states, next_states=b.next_states, actions=b.actions, log_probs=b.log_probs, values=b.values,
+            terminated=b.terminated, truncated=b.truncated,
+            time_index=rollout.transitions.time_index.reshape(steps, n_envs),
+            keys_t=keys_t, keys_t1=keys_t1, finished_episodes=rollout.finished_episodes,
+            frames_rendered=rollout.frames_rendered, render_seconds=rollout.render_seconds,
+            records_written=written, last_seq=self._seq,
+        )
+
+    def _records(self, rollout, n_envs: int) -> tuple[list[Key], list[Key], list[StepRecord]]:
+        b, tr = rollout.batch, rollout.transitions
+        steps = b.states.shape[0]
+        frame_t = tr.frame_t.reshape(steps, n_envs)
+        frame_t1 = tr.frame_t1.reshape(steps, n_envs)
+        time_index = tr.time_index.reshape(steps, n_envs)
+        keys_t: list[Key] = []
+        keys_t1: list[Key] = []
+        records: list[StepRecord] = []
+        version = self.policy.version
+
+        def record(env: int, t: int, frame_idx: int, state, action=None, log_prob=None, value=None,
+                   terminated=False, truncated=False) -> Key:
+            self._seq += 1
+            if t == 0:
+                self._episode_name[env] = f"w{self.worker_id}e{env}s{self._seq}"
+            key = (self._episode_name[env], t)
+            records.append(StepRecord(
+                run_id=self.run_id, worker_id=self.worker_id, seq=self._seq, episode_id=key[0], t=t,
+                state=state, frame=self._local.frames.frames(np.array([frame_idx]))[0],
+                action=action, log_prob=log_prob, value=value, terminated=bool(terminated), truncated=bool(truncated),
+                policy_version=version))
+            return key
+
+        for t in range(steps):
+            for k in range(n_envs):
+                t1 = int(time_index[t, k])
+                if t1 == 1:  # s_t is a reset state: its frame is written once, as t = 0
+                    keys_t.append(record(k, 0, int(frame_t[t, k]), b.states[t, k]))
+                else:
+                    keys_t.append((self._episode_name[k], t1 - 1))
+                keys_t1.append(record(k, t1, int(frame_t1[t, k]), b.next_states[t, k], b.actions[t, k].astype(np.float32),
+                                      float(b.log_probs[t, k]), float(b.values[t, k]), b.terminated[t, k], b.truncated[t, k]))
+        return keys_t, keys_t1, records
+
+    def close(self) -> None:
+        self.collector.close()

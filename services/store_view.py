@@ -1,0 +1,92 @@
+"""The replay store seen through the in-process replay's interface, so the core's reward models run
+unchanged on records written by remote workers.
+
+The core addresses frames by integer index (`PairedReplay`); the store by (episode_id, t). This view
+hands out integer handles for keys as they come (an iteration's transitions, or a sample), valid
+until `reset()` at the start of the next iteration.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+
+from .replay.store import Key, ReplayStore
+
+
+class _Frames:
+    def __init__(self, view: StoreReplayView):
+        self._view = view
+
+    def frames(self, handles: np.ndarray) -> np.ndarray:
+        return self._view.stacks(handles, 1)[:, 0]
+
+
+class StoreReplayView:
+    """`stacks`, `states`, `sample_indices` and `frames.frames` of `PairedReplay`, over a ReplayStore."""
+
+    def __init__(self, store: ReplayStore, sample_stack: int):
+        self.store = store
+        self.sample_stack = sample_stack
+        self.frames = _Frames(self)
+        self.reset()
+
+    def reset(self) -> None:
+        self._keys: list[Key] = []
+        self._handle: dict[Key, int] = {}
+        self._states: dict[int, np.ndarray] = {}
+        self._stacks: dict[tuple[int, int], np.ndarray] = {}
+
+    def register(self, keys: Sequence[Key]) -> np.ndarray:
+        """Integer handles for keys (the same key always gets the same handle until reset)."""
+        out = np.empty(len(keys), dtype=np.int64)
+        for i, key in enumerate(keys):
+            key = (str(key[0]), int(key[1]))
+            handle = self._handle.get(key)
+            if handle is None:
+                handle = self._handle[key] = len(self._keys)
+                self._keys.append(key)
+            out[i] = handle
+        return out
+
+    def keys(self, handles: np.ndarray) -> list[Key]:
+        return [self._keys[int(h)] for h in np.asarray(handles).reshape(-1)]
+
+    def __len__(self) -> int:
+        return self.store.size()
+
+    def _remember(self, handles: np.ndarray, stack: int, stacks: np.ndarray, states: np.ndarray) -> None:
+        for h, frames, state in zip(handles, stacks, states):
+            self._stacks[(int(h), stack)] = frames
+            self._states[int(h)] = state
+
+    def stacks(self, handles: np.ndarray, stack: int) -> np.ndarray:
+        handles = np.asarray(handles, dtype=np.int64)
+        flat = handles.reshape(-1)
+        missing = [int(h) for h in dict.fromkeys(flat.tolist()) if (int(h), stack) not in self._stacks]
+        if missing:
+            wanted = self.keys(np.array(missing))
+            batch = self.store.get_stacks(wanted, stack)
+            if len(batch.keys) != len(wanted):
+                gone = sorted(set(wanted) - {tuple(k) for k in batch.keys})[:3]
+                raise LookupError(
+                    f"{len(wanted) - len(batch.keys)} records of this iteration are no longer in the replay store "
+                    f"(e.g. {gone}): its capacity is too small for one iteration of all workers; raise observer.fifo_capacity")
+            self._remember(np.array(missing), stack, batch.stacks, batch.states)
+        out = np.stack([self._stacks[(int(h), stack)] for h in flat])
+        return out.reshape(*handles.shape, *out.shape[1:])
+
+    def states(self, handles: np.ndarray) -> np.ndarray:
+        """States of records already read (no second read), else read now."""
+        handles = np.asarray(handles, dtype=np.int64).reshape(-1)
+        if any(int(h) not in self._states for h in handles):
+            self.stacks(handles, 1)
+        return np.stack([self._states[int(h)] for h in handles])
+
+    def sample_indices(self, batch_size: int, rng: np.random.Generator) -> np.ndarray:
+        """Uniform over the records the store holds; the sample's stacks are read in the same call."""
+        batch = self.store.sample_stacks(batch_size, self.sample_stack, rng)
+        handles = self.register(batch.keys)
+        self._remember(handles, self.sample_stack, batch.stacks, batch.states)
+        return handles

@@ -1,0 +1,93 @@
+"""The rollout worker and the store view, without Ray: records in the store rebuild exactly the
+stacks each env saw, keys survive a worker restart, and the core's reward models read the store."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from conftest import tiny_config
+from services.coordinator import assemble
+from services.learners import RewardLearner, TransitionBatch
+from services.replay import EmbeddedStore
+from services.rollout_worker import RolloutWorker
+from services.store_view import StoreReplayView
+from vgaifoso_core.demos import StatesPurpose, load_demo_video, load_expert_states
+from vgaifoso_core.envs import PairedEnv
+
+
+class StackRecorder(PairedEnv):
+    """A real PairedEnv that keeps the stack it holds after each step (its own frame deque)."""
+
+    def step(self, action):
+        step = super().step(action)
+        self.seen.append(self.stack().copy())
+        return step
+
+
+def worker_with_recorders(store, worker_id=0, seed=0):
+    cfg = tiny_config("vgaifo-so")
+    worker = RolloutWorker(worker_id, cfg, store, run_id="t", seed=seed)
+    for i, env in enumerate(worker.collector.envs):
+        env.__class__ = StackRecorder
+        env.seen = []
+    return worker
+
+
+def test_worker_records_rebuild_each_envs_stacks():
+    store = EmbeddedStore(10_000, "t")
+    worker = worker_with_recorders(store)
+    part = worker.collect(100)
+    assert part.finished_episodes, "the test needs episode ends inside the collection"
+    assert part.records_written == store.size() == 2 * 100 + sum(1 for _ in part.finished_episodes) + 2
+    n_envs = part.states.shape[1]
+    for k, env in enumerate(worker.collector.envs):
+        keys = part.keys_t1[k::n_envs]
+        batch = store.get_stacks(keys, 3)
+        assert np.array_equal(batch.stacks, np.stack(env.seen)), f"env {k}"
+        np.testing.assert_array_equal(batch.states, part.next_states[:, k])
+    # s_t's record is s_{t-1}'s s_{t+1}, or the episode's reset record (t = 0)
+    assert all(kt[1] == kt1[1] - 1 and kt[0] == kt1[0] for kt, kt1 in zip(part.keys_t, part.keys_t1))
+    assert part.last_seq == store.latest_seq(0) == store.size() - 1
+
+
+def test_restarted_worker_continues_seq_and_never_reuses_episode_ids():
+    store = EmbeddedStore(10_000, "t")
+    first = RolloutWorker(0, tiny_config("vgaifo-so"), store, run_id="t", seed=0).collect(20)
+    again = RolloutWorker(0, tiny_config("vgaifo-so"), store, run_id="t", seed=0).collect(20)  # same seed: same frames
+    assert again.records_written == first.records_written  # nothing skipped as a duplicate
+    assert not {k[0] for k in first.keys_t1} & {k[0] for k in again.keys_t1}
+    assert store.latest_seq(0) == first.records_written + again.records_written - 1
+
+
+def test_assemble_orders_keys_like_the_batch():
+    store = EmbeddedStore(10_000, "t")
+    parts = [RolloutWorker(w, tiny_config("vgaifo-so"), store, run_id="t", seed=10 * w).collect(8) for w in (0, 1)]
+    batch, transitions = assemble(parts)
+    assert batch.states.shape[:2] == (8, 4)
+    rebuilt = store.get_stacks(transitions.keys_t1, 1).states
+    np.testing.assert_array_equal(rebuilt, transitions.next_states)
+    np.testing.assert_array_equal(transitions.next_states, batch.next_states.reshape(32, -1))
+
+
+def test_view_refuses_evicted_records_with_the_fix():
+    store = EmbeddedStore(30, "t")
+    part = RolloutWorker(0, tiny_config("vgaifo-so"), store, run_id="t", seed=0).collect(40)
+    view = StoreReplayView(store, 3)
+    with pytest.raises(LookupError, match="fifo_capacity"):
+        view.stacks(view.register(part.keys_t1[:5]), 3)
+
+
+@pytest.mark.parametrize("algo", ["vgaifo-so", "vgaifo", "tcn", "gaifo"])
+def test_reward_learner_runs_the_core_models_on_the_store(algo, ip_demos):
+    cfg = tiny_config(algo)
+    store = EmbeddedStore(10_000, "t")
+    part = RolloutWorker(0, cfg, store if cfg.is_visual else None, run_id="t", seed=0).collect(64)
+    video = load_demo_video(ip_demos)
+    states = load_expert_states(ip_demos, video, StatesPurpose.GAIFO_PRIVILEGED) if algo == "gaifo" else None
+    learner = RewardLearner(cfg, part.states.shape[2], video, states, lambda: store, seed=0)
+    _, transitions = assemble([part])
+    rewards, metrics = learner.update_and_reward(transitions)
+    assert rewards.shape == (64 * cfg.env.num_envs,) and np.all(np.isfinite(rewards))
+    if algo in ("vgaifo-so", "vgaifo", "gaifo"):
+        assert 0.0 <= metrics["discriminator_accuracy"] <= 1.0
