@@ -8,7 +8,8 @@ BIN := $(VENV)/bin
 # torch first and pinned: an unpinned torch pulls a CUDA build of several GB.
 TORCH_PIN := torch==2.13.0
 # Debian packages the headless renderer needs (EGL through Mesa's software rasterizer).
-APT_PACKAGES := libegl1 libgl1 libegl-mesa0 libgl1-mesa-dri libglx-mesa0
+# redis-server: the replay store tests start their own private server (never as a system service).
+APT_PACKAGES := libegl1 libgl1 libegl-mesa0 libgl1-mesa-dri libglx-mesa0 redis-server
 STAMP := $(VENV)/.installed-$(shell cat pyproject.toml | sha1sum | cut -c1-12)
 PYTEST_ARGS ?=
 
