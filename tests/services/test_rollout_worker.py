@@ -8,21 +8,12 @@ import pytest
 
 from conftest import tiny_config
 from services.coordinator import assemble
-from services.learners import RewardLearner, TransitionBatch
+from services.learners import RewardLearner
 from services.replay import EmbeddedStore
 from services.rollout_worker import RolloutWorker
 from services.store_view import StoreReplayView
+from test_rollout import StackRecorder
 from vgaifoso_core.demos import StatesPurpose, load_demo_video, load_expert_states
-from vgaifoso_core.envs import PairedEnv
-
-
-class StackRecorder(PairedEnv):
-    """A real PairedEnv that keeps the stack it holds after each step (its own frame deque)."""
-
-    def step(self, action):
-        step = super().step(action)
-        self.seen.append(self.stack().copy())
-        return step
 
 
 def worker_with_recorders(store, worker_id=0, seed=0):

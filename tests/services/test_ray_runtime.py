@@ -1,0 +1,65 @@
+"""The Ray engine end to end on a real local Ray: workers, the embedded store actor, learners, broadcast."""
+
+from __future__ import annotations
+
+import functools
+import os
+import signal
+
+import numpy as np
+import pytest
+
+ray = pytest.importorskip("ray")
+
+from conftest import tiny_config  # noqa: E402
+from services.coordinator import RayEngine, RuntimeOptions  # noqa: E402
+from vgaifoso_core.demos import StatesPurpose, load_demo_video, load_expert_states  # noqa: E402
+from vgaifoso_core.trainer import ImitationTrainer  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def local_ray():
+    ray.init(num_cpus=2, include_dashboard=False, configure_logging=False, log_to_driver=False)
+    yield
+    ray.shutdown()
+
+
+def trainer(algo, ip_demos, out, **changes):
+    cfg = tiny_config(algo, **changes)
+    video = load_demo_video(ip_demos, expect=cfg.env)
+    purpose = StatesPurpose.GAIFO_PRIVILEGED if algo == "gaifo" else StatesPurpose.OBSERVER_ANALYSIS
+    states = load_expert_states(ip_demos, video, purpose)
+    runtime = RuntimeOptions(workers=2, envs_per_worker=1)
+    return ImitationTrainer(cfg, video, states, out, log=lambda _l: None,
+                            engine_factory=functools.partial(RayEngine, runtime=runtime))
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("algo", ["vgaifo-so", "gaifo"])
+def test_ray_engine_runs_and_broadcasts_versions(algo, ip_demos, tmp_path, local_ray):
+    t = trainer(algo, ip_demos, tmp_path)
+    first = t._iteration()
+    second = t._iteration()
+    # 2 workers x 1 env x 128 steps per iteration; each PPO update is one new policy version
+    assert (first["env_steps"], second["env_steps"]) == (256, 512)
+    assert (first["policy_version"], second["policy_version"]) == (1, 2)
+    # workers acted with the version broadcast before the update: one behind the new one
+    assert first["worker_0_version_lag"] == first["worker_1_version_lag"] == 1
+    assert np.isfinite(second["ppo_policy_loss"]) and 0 <= second["discriminator_accuracy"] <= 1
+    if algo == "vgaifo-so":
+        assert second["records_written"] >= 256 and second["replay_records"] >= 512  # plus reset frames
+        assert "observer_l2_error_expert" in second
+    t.save()
+    t.engine.close()
+
+
+@pytest.mark.slow
+def test_killed_worker_is_restarted_and_counted(ip_demos, tmp_path, local_ray):
+    t = trainer("gaifo", ip_demos, tmp_path)
+    t._iteration()
+    pid = ray.get(t.engine.workers[0].pid.remote())
+    os.kill(pid, signal.SIGKILL)
+    metrics = t._iteration()
+    assert metrics["actor_restarts"] >= 1 and metrics["env_steps"] == 512
+    assert ray.get(t.engine.workers[0].pid.remote()) != pid
+    t.engine.close()
