@@ -102,3 +102,22 @@ def test_gaifo_needs_the_states_file(ip_demos, tmp_path):
     cfg = tiny_config("gaifo")
     with pytest.raises(ValueError, match="true states"):
         ImitationTrainer(cfg, load_demo_video(ip_demos), None, tmp_path, log=lambda _l: None)
+
+
+def test_restore_continues_counters_weights_and_curve(ip_demos, tmp_path):
+    from vgaifoso_core.checkpoint import load_checkpoint
+
+    first = make_trainer("gaifo", ip_demos, tmp_path, total_steps=1024)
+    with open(tmp_path / METRICS_FILE, "w") as f:
+        for _ in range(3):
+            f.write(json.dumps(first._iteration()) + "\n")
+            if first.iteration == 2:
+                first.save()  # the last checkpoint; iteration 3 is logged after it, then the run "dies"
+                saved = weights(first)
+    second = make_trainer("gaifo", ip_demos, tmp_path, total_steps=1024)
+    second.restore(load_checkpoint(tmp_path / "checkpoint.pt"))
+    assert (second.iteration, second.engine.env_steps) == (2, 512)
+    assert_same_weights(weights(second), saved)
+    second.run()
+    rows = [json.loads(line) for line in (tmp_path / METRICS_FILE).read_text().splitlines()]
+    assert [r["iteration"] for r in rows] == [1, 2, 3, 4] and rows[-1]["env_steps"] == 1024

@@ -110,25 +110,53 @@ def default_demos(env_cfg: EnvConfig) -> Path:
 # -- train / eval --------------------------------------------------------------------------------
 
 
-def cmd_train(args: argparse.Namespace) -> int:
+RUN_FILE = "run.json"  # what a run folder needs to be resumed: where its demos are, which engine ran it
+
+
+def cmd_train(args: argparse.Namespace, engine_factory=None, listeners=None, engine_kind: str = "serial") -> int:
+    """Train (or resume) one run. The services CLI passes the Ray engine and the metrics exporter."""
+    from .checkpoint import load_checkpoint
     from .envs import make_env
     from .reporting import plot_learning_curve, side_by_side_video
-    from .trainer import ImitationTrainer
+    from .trainer import CHECKPOINT_FILE, ImitationTrainer
 
-    cfg = _with_overrides(_load_config(args.config), args)
-    make_env(cfg.env).close()
-    out = Path(args.out) if args.out else REPO_ROOT / "runs" / f"{cfg.algo}-{cfg.env.id}-s{cfg.seed}-{time.strftime('%Y%m%d-%H%M%S')}"
-    if (out / "checkpoint.pt").exists():
-        raise ValueError(f"{out} already holds a run; choose another --out (nothing was overwritten)")
-    demos_path = Path(args.demos) if args.demos else default_demos(cfg.env)
+    resume = getattr(args, "resume", None)
+    if resume:
+        out = Path(resume)
+        run = json.loads((out / RUN_FILE).read_text()) if (out / RUN_FILE).is_file() else None
+        if run is None or not (out / CHECKPOINT_FILE).is_file():
+            raise ValueError(f"{out} is not a run folder with a checkpoint; nothing to resume")
+        tree = load_checkpoint(out / CHECKPOINT_FILE)
+        cfg = config_mod.from_dict(tree["config"])
+        for flag, have in (("algo", cfg.algo), ("env", cfg.env.id)):
+            asked = getattr(args, flag, None)
+            if asked is not None and asked != have:
+                raise ValueError(f"--resume {out}: that run is {flag} {have}, not {asked}; drop --{flag} or start a new run")
+        if run["engine"] != engine_kind:
+            raise ValueError(f"--resume {out}: that run ran on the {run['engine']} engine, this one is {engine_kind}; "
+                             f"resume it {'with --serial' if run['engine'] == 'serial' else 'without --serial'}")
+        demos_path = Path(run["demos"])
+    else:
+        cfg = _with_overrides(_load_config(args.config), args)
+        make_env(cfg.env).close()
+        out = Path(args.out) if args.out else REPO_ROOT / "runs" / f"{cfg.algo}-{cfg.env.id}-s{cfg.seed}-{time.strftime('%Y%m%d-%H%M%S')}"
+        if (out / CHECKPOINT_FILE).exists():
+            raise ValueError(f"{out} already holds a run; choose another --out or --resume it (nothing was overwritten)")
+        demos_path = Path(args.demos) if args.demos else default_demos(cfg.env)
     demo = load_demo_video(demos_path, expect=cfg.env)
     expert_states = None
     needs_states = {"gaifo": StatesPurpose.GAIFO_PRIVILEGED, "vgaifo-so": StatesPurpose.OBSERVER_ANALYSIS,
                     "control-untrained-d": StatesPurpose.OBSERVER_ANALYSIS}.get(cfg.algo)
     if needs_states is not None and (cfg.algo == "gaifo" or states_path_for(demos_path).is_file()):
         expert_states = load_expert_states(demos_path, demo, needs_states)
-    trainer = ImitationTrainer(cfg, demo, expert_states, out, log=_log)
-    summary = trainer.run()
+    trainer = ImitationTrainer(cfg, demo, expert_states, out, log=_log, engine_factory=engine_factory, listeners=listeners)
+    if resume:
+        trainer.restore(tree)
+        _log(f"resumed {out} at iteration {trainer.iteration}, {trainer.engine.env_steps} env steps")
+    else:
+        out.mkdir(parents=True, exist_ok=True)
+        (out / RUN_FILE).write_text(json.dumps({"demos": str(demos_path.resolve()), "engine": engine_kind}) + "\n")
+    summary = trainer.run()  # closes the engine, also on errors
     curve = plot_learning_curve(out, f"{cfg.algo} on {cfg.env.id}")
     video = side_by_side_video(out, trainer.demo, trainer.acting.deterministic_action, cfg.env)
     _log(f"done: normalized return {summary.get('normalized_return', float('nan')):.3f} after {summary['env_steps']} env steps "
@@ -195,6 +223,7 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--seed", type=int)
     tr.add_argument("--device", choices=("auto", "cpu", "cuda"))
     tr.add_argument("--out", help="run folder (default: runs/<algo>-<env>-s<seed>-<time>)")
+    tr.add_argument("--resume", metavar="RUN_DIR", help="continue a run from its last checkpoint")
     tr.set_defaults(func=cmd_train)
 
     ev = sub.add_parser("eval", help="evaluate a run's latest policy on the true reward")
@@ -206,8 +235,15 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+def resolve_config(args: argparse.Namespace) -> TrainConfig:
+    """The run's config: from its checkpoint when resuming, else the file and the flags."""
+    if getattr(args, "resume", None):
+        return config_mod.load_toml(Path(args.resume) / "config.toml")
+    return _with_overrides(_load_config(args.config), args)
+
+
+def main(argv: list[str] | None = None, build=build_parser) -> int:
+    args = build().parse_args(argv)
     try:
         return args.func(args)
     except (ConfigError, DemoError, CheckpointError, FileNotFoundError, ValueError) as exc:

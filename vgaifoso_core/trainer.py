@@ -189,25 +189,28 @@ class ImitationTrainer:
                  f"{self.demo.num_episodes} demos (return {self.info.demonstrator_return:.1f}, random "
                  f"{self.info.random_return:.1f}), device {self.device}, out {self.out_dir}")
         stopped_early = False
-        with open(self.out_dir / METRICS_FILE, "a") as metrics_file:
-            while self.iteration < cfg.num_iterations:
-                metrics = self._iteration()
-                metrics["wall_time_s"] = self.elapsed_before + time.time() - self.start_time
-                metrics_file.write(json.dumps(metrics) + "\n")
-                metrics_file.flush()
-                for listener in self.listeners:
-                    listener(metrics)
-                self._progress(metrics)
-                if self.iteration % cfg.checkpoint_every == 0:
-                    self.save()
-                norm = metrics.get("normalized_return")
-                if norm is not None:
-                    self.best_normalized = max(self.best_normalized, norm)
-                    if cfg.stop_at_normalized_return > 0 and norm >= cfg.stop_at_normalized_return:
-                        self.log(f"reached normalized return {norm:.3f} >= {cfg.stop_at_normalized_return}: stopping")
-                        stopped_early = True
-                        break
-        self.save()
+        try:
+            with open(self.out_dir / METRICS_FILE, "a") as metrics_file:
+                while self.iteration < cfg.num_iterations:
+                    metrics = self._iteration()
+                    metrics["wall_time_s"] = self.elapsed_before + time.time() - self.start_time
+                    metrics_file.write(json.dumps(metrics) + "\n")
+                    metrics_file.flush()
+                    for listener in self.listeners:
+                        listener(metrics)
+                    self._progress(metrics)
+                    if self.iteration % cfg.checkpoint_every == 0:
+                        self.save()
+                    norm = metrics.get("normalized_return")
+                    if norm is not None:
+                        self.best_normalized = max(self.best_normalized, norm)
+                        if cfg.stop_at_normalized_return > 0 and norm >= cfg.stop_at_normalized_return:
+                            self.log(f"reached normalized return {norm:.3f} >= {cfg.stop_at_normalized_return}: stopping")
+                            stopped_early = True
+                            break
+            self.save()
+        finally:
+            self.engine.close()
         summary = {
             "algo": cfg.algo, "env": cfg.env.id, "seed": cfg.seed, "env_steps": self.engine.env_steps,
             "iterations": self.iteration, "stopped_early": stopped_early,
@@ -216,7 +219,6 @@ class ImitationTrainer:
             "num_demos": self.demo.num_episodes, **self.last_eval,
         }
         (self.out_dir / SUMMARY_FILE).write_text(json.dumps(summary, indent=2) + "\n")
-        self.engine.close()
         return summary
 
     def _progress(self, m: dict[str, float]) -> None:
@@ -248,9 +250,16 @@ class ImitationTrainer:
         save_policy(self.out_dir / POLICY_FILE, self.engine.policy, self.cfg, self.info, self.engine.env_steps)
 
     def restore(self, tree: dict) -> None:
+        """Continue from a checkpoint; metrics logged after it (by a run killed later) are dropped,
+        so the curve continues from exactly the restored iteration."""
         self.iteration = int(tree["iteration"])
         self.elapsed_before = float(tree["wall_time_s"])
         self.engine.load_state_dict(tree["engine"])
+        path = self.out_dir / METRICS_FILE
+        if path.is_file():
+            kept = [line for line in path.read_text().splitlines()
+                    if line.strip() and json.loads(line)["iteration"] <= self.iteration]
+            path.write_text("".join(line + "\n" for line in kept))
 
 
 def save_policy(path: Path, policy: Policy, cfg: TrainConfig, info: RunInfo, env_steps: int) -> None:
