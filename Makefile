@@ -16,7 +16,7 @@ PYTEST_ARGS ?=
 .PHONY: run test setup system-packages clean bench
 
 run: setup
-	$(BIN)/vgaifoso train --algo vgaifo-so --env InvertedPendulum-v5 --config configs/main.toml --out runs/main-$$(date +%Y%m%d-%H%M%S)
+	$(BIN)/vgaifoso train --serial --algo vgaifo-so --env InvertedPendulum-v5 --config configs/main.toml --out runs/main-$$(date +%Y%m%d-%H%M%S)
 
 test: setup
 	$(BIN)/python -m pytest $(PYTEST_ARGS)
