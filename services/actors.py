@@ -3,6 +3,11 @@
 Each actor holds one role object and forwards calls to it; all logic lives in the roles. Rollout
 workers are restarted by Ray when they die (`max_restarts=-1`); the coordinator notices the failed
 call, counts the restart, and asks the new incarnation again.
+
+Resources: a rollout worker reserves one CPU (it works the whole time); the learners reserve none,
+since they run while the workers wait for the next weights (the phases alternate), and otherwise
+a 2-core machine could not place 2 workers and 3 learners at all. Learners take a GPU share where the
+cluster has GPUs (`coordinator._gpus_per_learner`).
 """
 
 from __future__ import annotations
@@ -14,7 +19,7 @@ from typing import Any
 import numpy as np
 import ray
 
-from .learners import PolicyLearner, RewardLearner
+from .learners import ObserverLearner, PolicyLearner, RewardLearner
 from .replay.embedded import EmbeddedStore
 from .replay.store import ReplayStore, open_store
 from .rollout_worker import RolloutWorker
@@ -102,7 +107,7 @@ class StoreSpec:
         return open_store(self.url, self.run_id, self.capacity)
 
 
-@ray.remote(max_restarts=-1, max_task_retries=0)
+@ray.remote(num_cpus=1, max_restarts=-1, max_task_retries=0)
 class RolloutWorkerActor:
     def __init__(self, worker_id: int, cfg, store: StoreSpec, run_id: str, seed: int):
         self.worker = RolloutWorker(worker_id, cfg, store.open() if cfg.is_visual else None, run_id, seed)
@@ -117,10 +122,20 @@ class RolloutWorkerActor:
         return os.getpid()
 
 
-@ray.remote
-class RewardLearnerActor:
+@ray.remote(num_cpus=0)
+class ObserverLearnerActor:
     def __init__(self, cfg, state_dim: int, demo, expert_states, store: StoreSpec, seed: int):
-        self.role = RewardLearner(cfg, state_dim, demo, expert_states, store.open, seed)
+        self.role = ObserverLearner(cfg, state_dim, demo, expert_states, store.open, seed)
+
+    def call(self, method: str, *args: Any) -> Any:
+        return getattr(self.role, method)(*args)
+
+
+@ray.remote(num_cpus=0)
+class RewardLearnerActor:
+    def __init__(self, cfg, state_dim: int, demo, expert_states, store: StoreSpec, seed: int, observer=None):
+        call = None if observer is None else (lambda method, *args: ray.get(observer.call.remote(method, *args)))
+        self.role = RewardLearner(cfg, state_dim, demo, expert_states, store.open, seed, observer_call=call)
 
     def update_and_reward(self, batch):
         return self.role.update_and_reward(batch)
@@ -132,7 +147,7 @@ class RewardLearnerActor:
         self.role.load_state_dict(state)
 
 
-@ray.remote
+@ray.remote(num_cpus=0)
 class PolicyLearnerActor:
     def __init__(self, cfg, state_dim: int, action_dim: int, num_envs: int, seed: int):
         self.role = PolicyLearner(cfg, state_dim, action_dim, num_envs, seed)

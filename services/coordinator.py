@@ -2,8 +2,8 @@
 
 Per iteration: the policy learner's weights (version v) go out with one `ray.put` to every worker;
 each worker steps its envs, writes (state, frame) records to the store and returns its PPO share;
-the reward learner trains on the store (observer, then discriminator) and rewards the batch; the
-policy learner runs PPO and returns version v+1. It offers the `SerialEngine` interface, so
+the observer learner trains on the store, then (frozen) predicts states for the discriminator
+learner, which trains and rewards the batch; the policy learner runs PPO and returns version v+1. It offers the `SerialEngine` interface, so
 `ImitationTrainer`'s loop (evaluation, logs, checkpoints, stopping) is the same in both modes.
 """
 
@@ -23,10 +23,14 @@ from vgaifoso_core.demos import DemoVideo, ExpertStates
 from vgaifoso_core.ppo import Policy, PPOBatch
 from vgaifoso_core.trainer import rollout_metrics
 
-from .actors import (PolicyLearnerActor, ReplayActor, RewardLearnerActor, RolloutWorkerActor, StoreSpec,
-                     runtime_env)
+from .actors import (ObserverLearnerActor, PolicyLearnerActor, ReplayActor, RewardLearnerActor, RolloutWorkerActor,
+                     StoreSpec, runtime_env)
 from .learners import TransitionBatch
 from .rollout_worker import WorkerBatch
+
+
+OBSERVER_ALGOS = ("vgaifo-so", "control-untrained-d")
+"""Algorithms with a state observer, which then runs in an observer learner actor of its own."""
 
 
 @dataclass(frozen=True)
@@ -58,9 +62,16 @@ def ensure_ray(address: str | None) -> bool:
     return True
 
 
-def _gpus_per_learner() -> float:
+def _gpus_per_learner(learners: int) -> float:
+    """A share of one GPU per learner, so that all of them fit on a single-GPU machine."""
     gpus = ray.cluster_resources().get("GPU", 0)
-    return 0.5 if gpus >= 1 else 0.0
+    return min(1.0, gpus / learners) if gpus >= 1 else 0.0
+
+
+def _cpus_per_worker(workers: int) -> float:
+    """One CPU per rollout worker, or an equal share where the cluster has fewer CPUs than workers
+    (an actor that cannot be placed would make the first call wait forever)."""
+    return min(1.0, ray.cluster_resources().get("CPU", 1) / workers)
 
 
 class RayEngine:
@@ -80,14 +91,21 @@ class RayEngine:
         if runtime.replay is None and cfg.is_visual:
             self._replay_actor = ReplayActor.remote(capacity, self.run_id)
         self.store = StoreSpec(runtime.replay, self.run_id, capacity, self._replay_actor)
-        self.workers = [RolloutWorkerActor.remote(i, worker_cfg, self.store, self.run_id, cfg.seed + 1000 * i)
+        cpus = _cpus_per_worker(runtime.workers)
+        self.workers = [RolloutWorkerActor.options(num_cpus=cpus).remote(i, worker_cfg, self.store, self.run_id,
+                                                                          cfg.seed + 1000 * i)
                         for i in range(runtime.workers)]
         self.state_dim, self.action_dim = ray.get(self.workers[0].spaces.remote())
-        gpus = _gpus_per_learner()
+        gpus = _gpus_per_learner(3 if cfg.algo in OBSERVER_ALGOS else 2)
         self.policy_learner = PolicyLearnerActor.options(num_gpus=gpus).remote(
             self.cfg, self.state_dim, self.action_dim, self.cfg.env.num_envs, cfg.seed)
+        # VGAIfO-SO's observer is a learner of its own; the discriminator learner asks it for predictions.
+        self.observer_learner = None
+        if cfg.algo in OBSERVER_ALGOS:
+            self.observer_learner = ObserverLearnerActor.options(num_gpus=gpus).remote(
+                self.cfg, self.state_dim, demo, expert_states, self.store, cfg.seed + 11)
         self.reward_learner = RewardLearnerActor.options(num_gpus=gpus).remote(
-            self.cfg, self.state_dim, demo, expert_states, self.store, cfg.seed + 7)
+            self.cfg, self.state_dim, demo, expert_states, self.store, cfg.seed + 7, self.observer_learner)
         self.weights = ray.get(self.policy_learner.weights.remote())
         self.acting = Policy(self.state_dim, self.action_dim, cfg.ppo)
         self.acting.load_weights(self.weights)
@@ -163,7 +181,7 @@ class RayEngine:
         self.actor_restarts = int(tree["actor_restarts"])
 
     def close(self) -> None:
-        for actor in [*self.workers, self.policy_learner, self.reward_learner, self._replay_actor]:
+        for actor in [*self.workers, self.policy_learner, self.reward_learner, self.observer_learner, self._replay_actor]:
             if actor is not None:
                 ray.kill(actor)
         if self.started_ray:

@@ -1,8 +1,10 @@
 """The learner roles as plain classes; `services/actors.py` wraps each in a thin Ray actor.
 
-- `RewardLearner` hosts the core reward model of the run's algorithm (for VGAIfO-SO: the state
-  observer, then the discriminator over its frozen predictions), reading frames from the replay
-  store through `StoreReplayView`.
+- `ObserverLearner` hosts VGAIfO-SO's state observer, training on (stack, state) samples it reads
+  from the replay store itself.
+- `RewardLearner` (the discriminator learner) hosts the core reward model of the run's algorithm,
+  reading frames from the store through `StoreReplayView`; for VGAIfO-SO it calls the observer
+  learner for predictions, which are made with the observer frozen.
 - `PolicyLearner` hosts PPO and hands out versioned weights for the broadcast.
 Both take and return numpy arrays and plain dicts only, so nothing but data crosses process lines.
 """
@@ -16,7 +18,7 @@ import torch
 
 from vgaifoso_core.config import TrainConfig
 from vgaifoso_core.demos import DemoVideo, ExpertStates
-from vgaifoso_core.imitation import ImitatorTransitions, make_reward_model
+from vgaifoso_core.imitation import ImitatorTransitions, ObserverRole, make_reward_model
 from vgaifoso_core.ppo import PolicyWeights, PPOBatch, PPOLearner
 from vgaifoso_core.seeding import resolve_device, seed_everything
 
@@ -35,18 +37,83 @@ class TransitionBatch:
     keys_t1: list[Key] | None
 
 
-class RewardLearner:
-    """Trains the algorithm's reward model on each iteration's transitions and scores them."""
+class ObserverLearner:
+    """The state observer's role over the replay store, addressed by record keys (not local handles)."""
 
     def __init__(self, cfg: TrainConfig, state_dim: int, demo: DemoVideo, expert_states: ExpertStates | None,
                  store_factory, seed: int):
+        seed_everything(seed, cfg.torch_threads)
+        self.view = StoreReplayView(store_factory(), cfg.env.frame_stack)
+        self.role = ObserverRole(cfg, state_dim, demo, self.view, resolve_device(cfg.device), expert_states)
+        self.generator = torch.Generator().manual_seed(seed)
+
+    def train(self, new_states: np.ndarray, seed: int) -> dict[str, float]:
+        self.view.reset()
+        return self.role.train(new_states, np.random.default_rng(seed), self.generator)
+
+    def predict_keys(self, keys: list[Key], shape: tuple[int, ...]) -> np.ndarray:
+        return self.role.predict_replay(self.view.register(keys).reshape(shape))
+
+    def predict_demo(self, indices: np.ndarray) -> np.ndarray:
+        return self.role.predict_demo(indices)
+
+    def analysis(self) -> dict[str, float]:
+        return self.role.analysis()
+
+    def state_dict(self) -> dict:
+        return {"role": self.role.state_dict(), "torch_generator": self.generator.get_state()}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.role.load_state_dict(state["role"])
+        self.generator.set_state(state["torch_generator"])
+
+
+class RemoteObserver:
+    """`ObserverRole`'s interface for the discriminator learner, forwarded to the observer learner.
+
+    Replay indices are this process's view handles; they travel as record keys. The generators stay
+    on each side: the observer's random draws come from a seed drawn here, so runs stay seeded.
+    """
+
+    def __init__(self, call, view: StoreReplayView):
+        self._call = call  # call(method_name, *args) -> result, e.g. a Ray actor's methods with ray.get
+        self._view = view
+
+    def train(self, new_states, rng, generator) -> dict[str, float]:
+        return self._call("train", new_states, int(rng.integers(2**63)))
+
+    def predict_replay(self, indices: np.ndarray) -> np.ndarray:
+        indices = np.asarray(indices)
+        return self._call("predict_keys", self._view.keys(indices), indices.shape)
+
+    def predict_demo(self, indices: np.ndarray) -> np.ndarray:
+        return self._call("predict_demo", np.asarray(indices))
+
+    def analysis(self) -> dict[str, float]:
+        return self._call("analysis")
+
+    def state_dict(self) -> dict:
+        return self._call("state_dict")
+
+    def load_state_dict(self, state: dict) -> None:
+        self._call("load_state_dict", state)
+
+
+class RewardLearner:
+    """The discriminator learner: trains the algorithm's reward model on each iteration's transitions
+    and scores them. For VGAIfO-SO the observer it uses can be remote (`observer_call`)."""
+
+    def __init__(self, cfg: TrainConfig, state_dim: int, demo: DemoVideo, expert_states: ExpertStates | None,
+                 store_factory, seed: int, observer_call=None):
         seed_everything(seed, cfg.torch_threads)
         self.cfg = cfg
         self.device = resolve_device(cfg.device)
         self.view = StoreReplayView(store_factory(), cfg.env.frame_stack) if cfg.is_visual else None
         self.rng = np.random.default_rng(seed)
         self.generator = torch.Generator().manual_seed(seed)
-        self.model = make_reward_model(cfg, state_dim, demo, self.view, expert_states, self.device, self.rng)
+        observer = RemoteObserver(observer_call, self.view) if observer_call is not None else None
+        self.model = make_reward_model(cfg, state_dim, demo, self.view, expert_states, self.device, self.rng,
+                                       observer=observer)
 
     def update_and_reward(self, batch: TransitionBatch) -> tuple[np.ndarray, dict[str, float]]:
         frame_t = frame_t1 = None

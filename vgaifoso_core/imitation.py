@@ -91,40 +91,29 @@ class GAIfOReward(RewardModel):
         self.discriminator.load_state_dict(state["discriminator"])
 
 
-class VGAIfOSOReward(RewardModel):
-    """The paper's method: observer trained on the imitator's pairs, frozen, then D over (s_hat, s_hat')."""
+class ObserverRole:
+    """The observer's share of an iteration: train on the imitator's own pairs, then, frozen, predict.
 
-    needs_frames = True
+    A role of its own so that it can live in another process (the distributed runtime puts it in an
+    observer learner actor); `VGAIfOSOReward` talks to it only through these methods.
+    """
 
     def __init__(self, cfg: TrainConfig, state_dim: int, demo: DemoVideo, replay: PairedReplay, device: torch.device,
-                 analysis_states: ExpertStates | None = None, train_discriminator: bool = True):
+                 analysis_states: ExpertStates | None = None):
         self.cfg = cfg
         self.stack = cfg.env.frame_stack
         self.demo = demo
         self.replay = replay
-        self.train_discriminator = train_discriminator
         self.observer = StateObserver(3 * self.stack, cfg.env.frame_height, cfg.env.frame_width, state_dim, cfg.observer, device)
-        self.discriminator = Discriminator.over_states(state_dim, cfg.discriminator, device)
-        self.expert_t, self.expert_t1 = demo.transitions()
         self.analysis_states = analysis_states
-        self._imitator_inputs: np.ndarray | None = None
         if analysis_states is not None:
             pick = np.random.default_rng(cfg.seed + 7).choice(
                 demo.num_frames, size=min(cfg.observer.analysis_frames, demo.num_frames), replace=False)
             self._analysis_idx = np.sort(pick)
 
-    def _predict_replay(self, indices: np.ndarray) -> np.ndarray:
-        unique, inverse = np.unique(indices, return_inverse=True)
-        pred = self.observer.predict(stacks_to_channels(self.replay.stacks(unique, self.stack)))
-        return pred[inverse.reshape(indices.shape)]
-
-    def _predict_demo(self, indices: np.ndarray) -> np.ndarray:
-        unique, inverse = np.unique(indices, return_inverse=True)
-        pred = self.observer.predict(stacks_to_channels(self.demo.stacks(unique)))
-        return pred[inverse.reshape(indices.shape)]
-
-    def _train_observer(self, batch: ImitatorTransitions, rng, generator) -> dict[str, float]:
-        self.observer.observe_states(batch.next_states)
+    def train(self, new_states: np.ndarray, rng: np.random.Generator, generator: torch.Generator) -> dict[str, float]:
+        """Fold the new states into the target statistics, then N_s epochs of minibatches from the FIFO."""
+        self.observer.observe_states(new_states)
         ocfg = self.cfg.observer
         losses = []
         for _ in range(ocfg.epochs * ocfg.minibatches_per_epoch):
@@ -133,29 +122,66 @@ class VGAIfOSOReward(RewardModel):
             losses.append(self.observer.train_step(frames, self.replay.states(idx), generator))
         return {"observer_loss": float(np.mean(losses))}
 
+    def predict_replay(self, indices: np.ndarray) -> np.ndarray:
+        """s_hat for the imitator's frames at replay indices (any shape); each frame predicted once."""
+        unique, inverse = np.unique(indices, return_inverse=True)
+        pred = self.observer.predict(stacks_to_channels(self.replay.stacks(unique, self.stack)))
+        return pred[inverse.reshape(np.shape(indices))]
+
+    def predict_demo(self, indices: np.ndarray) -> np.ndarray:
+        """s_hat for demo frames (the expert's video) at frame indices (any shape)."""
+        unique, inverse = np.unique(indices, return_inverse=True)
+        pred = self.observer.predict(stacks_to_channels(self.demo.stacks(unique)))
+        return pred[inverse.reshape(np.shape(indices))]
+
+    def analysis(self) -> dict[str, float]:
+        """The paper's observer analysis: mean L2 error on the expert's held-out true states."""
+        if self.analysis_states is None:
+            return {}
+        pred = self.predict_demo(self._analysis_idx)
+        return {"observer_l2_error_expert": mean_l2_error(pred, self.analysis_states.states[self._analysis_idx])}
+
+    def state_dict(self) -> dict:
+        return self.observer.state_dict()
+
+    def load_state_dict(self, state: dict) -> None:
+        self.observer.load_state_dict(state)
+
+
+class VGAIfOSOReward(RewardModel):
+    """The paper's method: observer trained on the imitator's pairs, frozen, then D over (s_hat, s_hat')."""
+
+    needs_frames = True
+
+    def __init__(self, cfg: TrainConfig, state_dim: int, demo: DemoVideo, observer: ObserverRole, device: torch.device,
+                 train_discriminator: bool = True):
+        self.cfg = cfg
+        self.observer = observer
+        self.train_discriminator = train_discriminator
+        self.discriminator = Discriminator.over_states(state_dim, cfg.discriminator, device)
+        self.expert_t, self.expert_t1 = demo.transitions()
+        self._imitator_inputs: np.ndarray | None = None
+
     def update(self, batch, rng, generator):
         t0 = time.perf_counter()
-        metrics = self._train_observer(batch, rng, generator)
+        metrics = self.observer.train(batch.next_states, rng, generator)
         t1 = time.perf_counter()
         # The observer is frozen from here on: only predictions, no gradient steps, until next iteration.
-        both = np.stack([batch.frame_t, batch.frame_t1])
-        s_hat = self._predict_replay(both)
+        s_hat = self.observer.predict_replay(np.stack([batch.frame_t, batch.frame_t1]))
         metrics["observer_l2_error_imitator"] = mean_l2_error(s_hat[1], batch.next_states)
         if self.cfg.discriminator.imitator_true_states:
             self._imitator_inputs = _concat(batch.states, batch.next_states)
         else:
             self._imitator_inputs = _concat(s_hat[0], s_hat[1])
         pick = rng.integers(0, len(self.expert_t), size=self.cfg.observer.expert_transitions_per_iteration)
-        expert_hat = self._predict_demo(np.stack([self.expert_t[pick], self.expert_t1[pick]]))
+        expert_hat = self.observer.predict_demo(np.stack([self.expert_t[pick], self.expert_t1[pick]]))
         expert_inputs = _concat(expert_hat[0], expert_hat[1])
         t2 = time.perf_counter()
         if self.train_discriminator:
             d_metrics = self.discriminator.update(self._imitator_inputs, expert_inputs, rng, generator)
             metrics.update({f"discriminator_{k}": v for k, v in d_metrics.items()})
         t3 = time.perf_counter()
-        if self.analysis_states is not None:
-            pred = self._predict_demo(self._analysis_idx)
-            metrics["observer_l2_error_expert"] = mean_l2_error(pred, self.analysis_states.states[self._analysis_idx])
+        metrics.update(self.observer.analysis())
         metrics.update({"time_observer_train_s": t1 - t0, "time_observer_inference_s": t2 - t1,
                         "time_discriminator_s": t3 - t2, "time_observer_analysis_s": time.perf_counter() - t3})
         return metrics
@@ -239,8 +265,10 @@ def _episode_transitions(lengths: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def make_reward_model(cfg: TrainConfig, state_dim: int, demo: DemoVideo, replay: PairedReplay | None,
-                      expert_states: ExpertStates | None, device: torch.device, rng: np.random.Generator) -> RewardModel:
-    """The reward model of `cfg.algo`. `expert_states` feeds GAIfO's D, and the observer analysis only."""
+                      expert_states: ExpertStates | None, device: torch.device, rng: np.random.Generator,
+                      observer: ObserverRole | None = None) -> RewardModel:
+    """The reward model of `cfg.algo`. `expert_states` feeds GAIfO's D, and the observer analysis only.
+    `observer` replaces the in-process observer (the distributed runtime passes a remote one)."""
     if cfg.algo == "control-constant":
         return ConstantReward()
     if cfg.algo == "gaifo":
@@ -249,8 +277,9 @@ def make_reward_model(cfg: TrainConfig, state_dim: int, demo: DemoVideo, replay:
         return GAIfOReward(cfg, expert_states, demo.episode_lengths, device)
     assert replay is not None, f"{cfg.algo} renders frames: pass the replay"
     if cfg.algo in ("vgaifo-so", "control-untrained-d"):
-        return VGAIfOSOReward(cfg, state_dim, demo, replay, device, analysis_states=expert_states,
-                              train_discriminator=cfg.algo == "vgaifo-so")
+        if observer is None:
+            observer = ObserverRole(cfg, state_dim, demo, replay, device, analysis_states=expert_states)
+        return VGAIfOSOReward(cfg, state_dim, demo, observer, device, train_discriminator=cfg.algo == "vgaifo-so")
     if cfg.algo == "vgaifo":
         return VGAIfOReward(cfg, demo, replay, device)
     if cfg.algo == "tcn":

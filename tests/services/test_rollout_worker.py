@@ -82,3 +82,26 @@ def test_reward_learner_runs_the_core_models_on_the_store(algo, ip_demos):
     assert rewards.shape == (64 * cfg.env.num_envs,) and np.all(np.isfinite(rewards))
     if algo in ("vgaifo-so", "vgaifo", "gaifo"):
         assert 0.0 <= metrics["discriminator_accuracy"] <= 1.0
+
+
+def test_discriminator_learner_with_a_separate_observer_learner(ip_demos):
+    """The split of the Ray runtime, in one process: the observer learner reads the store by record key."""
+    from services.learners import ObserverLearner
+
+    cfg = tiny_config("vgaifo-so")
+    store = EmbeddedStore(10_000, "t")
+    part = RolloutWorker(0, cfg, store, run_id="t", seed=0).collect(64)
+    video = load_demo_video(ip_demos)
+    states = load_expert_states(ip_demos, video, StatesPurpose.OBSERVER_ANALYSIS)
+    observer = ObserverLearner(cfg, part.states.shape[2], video, states, lambda: store, seed=1)
+    learner = RewardLearner(cfg, part.states.shape[2], video, None, lambda: store, seed=0,
+                            observer_call=lambda method, *args: getattr(observer, method)(*args))
+    _, transitions = assemble([part])
+    rewards, metrics = learner.update_and_reward(transitions)
+    assert rewards.shape == (128,) and np.all(rewards > 0)
+    assert metrics["observer_loss"] > 0 and "observer_l2_error_expert" in metrics
+    assert observer.role.observer.updates == cfg.observer.epochs * cfg.observer.minibatches_per_epoch
+    # the observer's own predictions for the batch are what the discriminator was fed
+    keys = transitions.keys_t1
+    s_hat = observer.predict_keys(keys, (len(keys),))
+    np.testing.assert_allclose(learner.model._imitator_inputs[:, s_hat.shape[1]:], s_hat)
