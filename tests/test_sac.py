@@ -28,7 +28,7 @@ from vgaifoso_core.sac import (
 from vgaifoso_core.seeding import seed_everything
 
 REPO = Path(__file__).resolve().parents[1]
-SAC_CONFIGS = ["InvertedDoublePendulum-v5", "Hopper-v5", "Walker2d-v5", "HalfCheetah-v5"]
+SAC_CONFIGS = ("InvertedDoublePendulum-v5", "Hopper-v5", "HalfCheetah-v5")
 
 
 @pytest.fixture(autouse=True)
@@ -289,6 +289,12 @@ def test_expert_algo_is_validated() -> None:
         from_dict({"sac": {"tau": 0.0}})
     with pytest.raises(ConfigError, match="unknown config key 'sac.lr'"):
         from_dict({"sac": {"lr": 1e-3}})
+
+
+@pytest.mark.parametrize("path", sorted((REPO / "configs" / "experts").glob("*.toml")), ids=lambda p: p.stem)
+def test_every_expert_config_loads_for_its_env(path) -> None:
+    cfg = load_toml(path)
+    assert cfg.env.id == path.stem and cfg.expert_algo in ("ppo", "sac")
 
 
 @pytest.mark.parametrize("env_id", SAC_CONFIGS)
