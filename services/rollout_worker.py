@@ -77,11 +77,10 @@ class RolloutWorker:
         return self.collector.state_dim, self.collector.action_dim
 
     def set_weights(self, weights: PolicyWeights) -> bool:
-        """Adopt weights newer than the ones held; stale ones are dropped and counted."""
-        if self.policy.version != 0 and weights.version <= self.policy.version:
-            self.stale_weights_dropped += 1
-            return False
-        return self.policy.load_weights(weights)
+        """Adopt weights newer than the ones held (`Policy.load_weights` decides); stale ones are counted."""
+        adopted = self.policy.load_weights(weights)
+        self.stale_weights_dropped += not adopted
+        return adopted
 
     def collect(self, steps: int, weights: PolicyWeights | None = None) -> WorkerBatch:
         if weights is not None:

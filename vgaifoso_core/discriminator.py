@@ -13,7 +13,7 @@ import torch
 
 from .config import DiscriminatorConfig
 from .losses import discriminator_loss, gradient_penalty, imitation_reward
-from .networks import CNNRegressor, TransitionDiscriminator, frames_to_tensor
+from .networks import CNNRegressor, TransitionDiscriminator, forward_in_chunks, frames_to_tensor
 from .normalization import RunningMeanStd
 
 
@@ -88,8 +88,7 @@ class Discriminator:
     @torch.no_grad()
     def logits_imitator_is_high(self, inputs: np.ndarray, chunk: int = 2048) -> np.ndarray:
         self.net.eval()
-        outs = [self.net(self._tensor(inputs[i : i + chunk])).cpu().numpy() for i in range(0, len(inputs), chunk)]
-        return np.concatenate(outs) if outs else np.zeros(0)
+        return forward_in_chunks(lambda x: self.net(self._tensor(x)), inputs, chunk)
 
     def rewards(self, inputs: np.ndarray) -> np.ndarray:
         """-log D_imitator per transition: positive, larger when the transition looks like the expert's."""

@@ -58,6 +58,14 @@ def frames_to_tensor(frames: np.ndarray, device: torch.device) -> torch.Tensor:
     return x.permute(0, 3, 1, 2).float().div_(255.0).contiguous(memory_format=torch.channels_last)
 
 
+@torch.no_grad()
+def forward_in_chunks(forward, inputs: np.ndarray, chunk: int, empty_shape: tuple[int, ...] = (0,)) -> np.ndarray:
+    """`forward` (a numpy slice -> tensor) over `inputs` in chunks, without gradients: large batches
+    of frames never sit in memory as float tensors all at once."""
+    outs = [forward(inputs[i : i + chunk]).cpu().numpy() for i in range(0, len(inputs), chunk)]
+    return np.concatenate(outs) if outs else np.zeros(empty_shape)
+
+
 class ConvEncoder(nn.Module):
     """Three convolutions (Nature-DQN widths) and a dense layer: frames -> feature vector."""
 

@@ -15,7 +15,7 @@ import torch.nn.functional as F
 
 from .config import ObserverConfig
 from .losses import observer_loss
-from .networks import CNNRegressor, frames_to_tensor
+from .networks import CNNRegressor, forward_in_chunks, frames_to_tensor
 from .normalization import RunningMeanStd
 
 
@@ -68,9 +68,8 @@ class StateObserver:
     def predict(self, frames: np.ndarray, chunk: int = 1024) -> np.ndarray:
         """Predicted states (in the env's units) for frames uint8 [B, H, W, C]; the network is not changed."""
         self.net.eval()
-        outs = [self.net(frames_to_tensor(frames[i : i + chunk], self.device)).cpu().numpy()
-                for i in range(0, len(frames), chunk)]
-        z = np.concatenate(outs) if outs else np.zeros((0, self.target_rms.mean.shape[0]))
+        z = forward_in_chunks(lambda f: self.net(frames_to_tensor(f, self.device)), frames, chunk,
+                              empty_shape=(0, self.target_rms.mean.shape[0]))
         return self.target_rms.denormalize(z)
 
     def state_dict(self) -> dict:

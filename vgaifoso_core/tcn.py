@@ -13,7 +13,7 @@ import torch
 
 from .config import TCNConfig
 from .losses import tcn_reward, triplet_loss
-from .networks import CNNRegressor, frames_to_tensor
+from .networks import CNNRegressor, forward_in_chunks, frames_to_tensor
 
 
 def sample_triplets(
@@ -65,9 +65,9 @@ class TCNEmbedder:
     @torch.no_grad()
     def embed(self, frames: np.ndarray, chunk: int = 1024) -> np.ndarray:
         self.net.eval()
-        outs = [torch.nn.functional.normalize(self.net(frames_to_tensor(frames[i : i + chunk], self.device)), dim=1).cpu().numpy()
-                for i in range(0, len(frames), chunk)]
-        return np.concatenate(outs)
+        return forward_in_chunks(
+            lambda f: torch.nn.functional.normalize(self.net(frames_to_tensor(f, self.device)), dim=1), frames, chunk,
+            empty_shape=(0, self.cfg.embedding_dim))
 
     def set_expert_targets(self, frames: np.ndarray, episode_lengths: np.ndarray) -> None:
         """Mean expert embedding at each time index, over the demos long enough to have it."""
