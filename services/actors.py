@@ -45,10 +45,27 @@ class ReplayActor:
     def rejected(self) -> int:
         return self.store.rejected_count
 
-    def sample(self, method: str, n: int, seed: int, *args: Any) -> Any:
-        """Sampling with a generator made here: a generator sent over would be a copy whose draws
-        the caller never sees, so every call would repeat the same sample."""
-        return getattr(self.store, method)(n, *args, np.random.default_rng(seed))
+    def sample(self, method: str, n: int, uniforms: np.ndarray, *args: Any) -> Any:
+        """Sampling from uniforms the caller drew: a generator sent over would be a copy whose draws
+        the caller never sees (every call would repeat the same sample), and with the caller's own
+        draws a sample here is the one an in-process store would give."""
+        return getattr(self.store, method)(n, *args, PredrawnUniforms(uniforms))
+
+
+class PredrawnUniforms:
+    """Stands in for the caller's generator inside the store actor: `random(n)` first returns the n
+    uniforms the caller drew; any further draw (a redraw) comes from a generator seeded by those
+    uniforms' bits, so the caller's generator advances exactly as with an in-process store."""
+
+    def __init__(self, uniforms: np.ndarray):
+        self._first: np.ndarray | None = np.asarray(uniforms, dtype=np.float64)
+        self._rest = np.random.default_rng(self._first.view(np.uint64))
+
+    def random(self, size: int | None = None):
+        first, self._first = self._first, None
+        if first is not None and size == len(first):
+            return first
+        return self._rest.random(size)
 
 
 class RemoteStore:
@@ -79,11 +96,15 @@ class RemoteStore:
     def rejected_count(self) -> int:
         return ray.get(self._handle.rejected.remote())
 
+    def _sample(self, method: str, n: int, rng: np.random.Generator, *args: Any) -> Any:
+        uniforms = rng.random(n)  # what an in-process store draws (`uniform_ranks`), and nothing more
+        return ray.get(self._handle.sample.remote(method, n, uniforms, *args))
+
     def sample_keys(self, n, rng: np.random.Generator):
-        return ray.get(self._handle.sample.remote("sample_keys", n, int(rng.integers(2**63))))
+        return self._sample("sample_keys", n, rng)
 
     def sample_stacks(self, n, stack, rng: np.random.Generator):
-        return ray.get(self._handle.sample.remote("sample_stacks", n, int(rng.integers(2**63)), stack))
+        return self._sample("sample_stacks", n, rng, stack)
 
     def get_stacks(self, keys, stack):
         return self._call("get_stacks", list(keys), stack)

@@ -20,17 +20,15 @@ import torch
 
 from vgaifoso_core.config import TrainConfig
 from vgaifoso_core.demos import DemoVideo, ExpertStates
+from vgaifoso_core.imitation import OBSERVER_ALGOS
 from vgaifoso_core.ppo import Policy, PPOBatch
+from vgaifoso_core.seeding import RoleSeeds
 from vgaifoso_core.trainer import rollout_metrics
 
 from .actors import (ObserverLearnerActor, PolicyLearnerActor, ReplayActor, RewardLearnerActor, RolloutWorkerActor,
                      StoreSpec, runtime_env)
 from .learners import TransitionBatch
 from .rollout_worker import WorkerBatch
-
-
-OBSERVER_ALGOS = ("vgaifo-so", "control-untrained-d")
-"""Algorithms with a state observer, which then runs in an observer learner actor of its own."""
 
 
 @dataclass(frozen=True)
@@ -92,25 +90,27 @@ class RayEngine:
             self._replay_actor = ReplayActor.remote(capacity, self.run_id)
         self.store = StoreSpec(runtime.replay, self.run_id, capacity, self._replay_actor)
         cpus = _cpus_per_worker(runtime.workers)
+        seeds = RoleSeeds.of(cfg.seed)
         self.workers = [RolloutWorkerActor.options(num_cpus=cpus).remote(i, worker_cfg, self.store, self.run_id,
-                                                                          cfg.seed + 1000 * i)
+                                                                          seeds.worker(i))
                         for i in range(runtime.workers)]
         self.state_dim, self.action_dim = ray.get(self.workers[0].spaces.remote())
         gpus = _gpus_per_learner(3 if cfg.algo in OBSERVER_ALGOS else 2)
         self.policy_learner = PolicyLearnerActor.options(num_gpus=gpus).remote(
-            self.cfg, self.state_dim, self.action_dim, self.cfg.env.num_envs, cfg.seed)
+            self.cfg, self.state_dim, self.action_dim, self.cfg.env.num_envs, seeds.policy)
         # VGAIfO-SO's observer is a learner of its own; the discriminator learner asks it for predictions.
         self.observer_learner = None
         if cfg.algo in OBSERVER_ALGOS:
             self.observer_learner = ObserverLearnerActor.options(num_gpus=gpus).remote(
-                self.cfg, self.state_dim, demo, expert_states, self.store, cfg.seed + 11)
+                self.cfg, self.state_dim, demo, expert_states, self.store, seeds.observer)
         self.reward_learner = RewardLearnerActor.options(num_gpus=gpus).remote(
-            self.cfg, self.state_dim, demo, expert_states, self.store, cfg.seed + 7, self.observer_learner)
+            self.cfg, self.state_dim, demo, expert_states, self.store, seeds.reward, self.observer_learner)
         self.weights = ray.get(self.policy_learner.weights.remote())
         self.acting = Policy(self.state_dim, self.action_dim, cfg.ppo)
         self.acting.load_weights(self.weights)
         self.total_steps = 0
         self.actor_restarts = 0
+        self.records_lost = 0
         self.worker_lag: dict[int, int] = {}
 
     @property
@@ -133,6 +133,8 @@ class RayEngine:
                 # Ray restarts the worker; its partial batch never reached the store (records are put at
                 # the end of a collection), so nothing half-written is left behind. Ask the new one.
                 self.actor_restarts += 1
+                # its whole share of this iteration is redone; none of it had reached the store
+                self.records_lost += steps * self.runtime.envs_per_worker
                 self.log(f"rollout worker {i} died ({type(exc).__name__}); retrying on its restarted actor")
                 time.sleep(0.5)
                 pending[i] = self.workers[i].collect.remote(steps, weights_ref)
@@ -162,7 +164,7 @@ class RayEngine:
             "time_rollout_s": t1 - t0, "time_render_s": max(p.render_seconds for p in parts),
             "time_reward_model_update_s": t2 - t1, "time_ppo_s": t3 - t2,
             "policy_version": self.weights.version, "actor_restarts": self.actor_restarts,
-            "records_written": sum(p.records_written for p in parts),
+            "replay_records_lost": self.records_lost, "records_written": sum(p.records_written for p in parts),
             **{f"worker_{w}_version_lag": lag for w, lag in self.worker_lag.items()},
         })
         return metrics
@@ -170,7 +172,8 @@ class RayEngine:
     def state_dict(self) -> dict:
         return {"policy_learner": ray.get(self.policy_learner.state_dict.remote()),
                 "reward_learner": ray.get(self.reward_learner.state_dict.remote()),
-                "env_steps": self.total_steps, "actor_restarts": self.actor_restarts}
+                "env_steps": self.total_steps, "actor_restarts": self.actor_restarts,
+                "replay_records_lost": self.records_lost}
 
     def load_state_dict(self, tree: dict) -> None:
         ray.get(self.policy_learner.load_state_dict.remote(tree["policy_learner"]))
@@ -179,6 +182,7 @@ class RayEngine:
         self.acting.load_weights(self.weights)
         self.total_steps = int(tree["env_steps"])
         self.actor_restarts = int(tree["actor_restarts"])
+        self.records_lost = int(tree["replay_records_lost"])
 
     def close(self) -> None:
         for actor in [*self.workers, self.policy_learner, self.reward_learner, self.observer_learner, self._replay_actor]:

@@ -44,12 +44,11 @@ class ObserverLearner:
                  store_factory, seed: int):
         seed_everything(seed, cfg.torch_threads)
         self.view = StoreReplayView(store_factory(), cfg.env.frame_stack)
-        self.role = ObserverRole(cfg, state_dim, demo, self.view, resolve_device(cfg.device), expert_states)
-        self.generator = torch.Generator().manual_seed(seed)
+        self.role = ObserverRole(cfg, state_dim, demo, self.view, resolve_device(cfg.device), expert_states, seed)
 
     def train(self, new_states: np.ndarray, seed: int) -> dict[str, float]:
         self.view.reset()
-        return self.role.train(new_states, np.random.default_rng(seed), self.generator)
+        return self.role.train(new_states, seed)
 
     def predict_keys(self, keys: list[Key], shape: tuple[int, ...]) -> np.ndarray:
         return self.role.predict_replay(self.view.register(keys).reshape(shape))
@@ -61,26 +60,25 @@ class ObserverLearner:
         return self.role.analysis()
 
     def state_dict(self) -> dict:
-        return {"role": self.role.state_dict(), "torch_generator": self.generator.get_state()}
+        return self.role.state_dict()
 
     def load_state_dict(self, state: dict) -> None:
-        self.role.load_state_dict(state["role"])
-        self.generator.set_state(state["torch_generator"])
+        self.role.load_state_dict(state)
 
 
 class RemoteObserver:
     """`ObserverRole`'s interface for the discriminator learner, forwarded to the observer learner.
 
-    Replay indices are this process's view handles; they travel as record keys. The generators stay
-    on each side: the observer's random draws come from a seed drawn here, so runs stay seeded.
+    Replay indices are this process's view handles; they travel as record keys. The observer's
+    sampling seed is drawn on this side (`VGAIfOSOReward.update`) and travels as a number.
     """
 
     def __init__(self, call, view: StoreReplayView):
         self._call = call  # call(method_name, *args) -> result, e.g. a Ray actor's methods with ray.get
         self._view = view
 
-    def train(self, new_states, rng, generator) -> dict[str, float]:
-        return self._call("train", new_states, int(rng.integers(2**63)))
+    def train(self, new_states, seed: int) -> dict[str, float]:
+        return self._call("train", new_states, seed)
 
     def predict_replay(self, indices: np.ndarray) -> np.ndarray:
         indices = np.asarray(indices)

@@ -68,6 +68,7 @@ class RolloutWorker:
         # Episode ids carry the seq of their reset record, so a restarted worker never reuses one;
         # the seq continues from what the store already holds of this worker (a retried put is a no-op).
         self._episode_name = [""] * len(envs)
+        self._key_of_frame: dict[int, Key] = {}  # local frame index -> its record's key, once written
         last = self.store.latest_seq(worker_id) if self.store is not None else None
         self._seq = -1 if last is None else last
         self.stale_weights_dropped = 0
@@ -105,38 +106,42 @@ class RolloutWorker:
         )
 
     def _records(self, rollout, n_envs: int) -> tuple[list[Key], list[Key], list[StepRecord]]:
+        """Every frame new in the local FIFO becomes one record, in frame order: the order the serial
+        engine's replay holds them in, so a store samples the same records from the same uniforms.
+        Reset frames are written as t = 0, also those of episodes that start at the batch's end."""
         b, tr = rollout.batch, rollout.transitions
         steps = b.states.shape[0]
         frame_t = tr.frame_t.reshape(steps, n_envs)
         frame_t1 = tr.frame_t1.reshape(steps, n_envs)
         time_index = tr.time_index.reshape(steps, n_envs)
-        keys_t: list[Key] = []
-        keys_t1: list[Key] = []
-        records: list[StepRecord] = []
-        version = self.policy.version
-
-        def record(env: int, t: int, frame_idx: int, state, action=None, log_prob=None, value=None,
-                   terminated=False, truncated=False) -> Key:
-            self._seq += 1
-            if t == 0:
-                self._episode_name[env] = f"w{self.worker_id}e{env}s{self._seq}"
-            key = (self._episode_name[env], t)
-            records.append(StepRecord(
-                run_id=self.run_id, worker_id=self.worker_id, seq=self._seq, episode_id=key[0], t=t,
-                state=state, frame=self._local.frames.frames(np.array([frame_idx]))[0],
-                action=action, log_prob=log_prob, value=value, terminated=bool(terminated), truncated=bool(truncated),
-                policy_version=version))
-            return key
-
+        new: dict[int, tuple[int, int, np.ndarray, tuple[int, int] | None]] = {}  # frame -> (env, t, state, step)
         for t in range(steps):
             for k in range(n_envs):
-                t1 = int(time_index[t, k])
-                if t1 == 1:  # s_t is a reset state: its frame is written once, as t = 0
-                    keys_t.append(record(k, 0, int(frame_t[t, k]), b.states[t, k]))
-                else:
-                    keys_t.append((self._episode_name[k], t1 - 1))
-                keys_t1.append(record(k, t1, int(frame_t1[t, k]), b.next_states[t, k], b.actions[t, k].astype(np.float32),
-                                      float(b.log_probs[t, k]), float(b.values[t, k]), b.terminated[t, k], b.truncated[t, k]))
+                if time_index[t, k] == 1:
+                    new.setdefault(int(frame_t[t, k]), (k, 0, b.states[t, k], None))
+                new[int(frame_t1[t, k])] = (k, int(time_index[t, k]), b.next_states[t, k], (t, k))
+        for k, frame, state in self.collector.episode_starts():
+            new.setdefault(frame, (k, 0, state, None))
+        records: list[StepRecord] = []
+        version = self.policy.version
+        for frame in sorted(f for f in new if f not in self._key_of_frame):
+            k, t, state, step = new[frame]
+            self._seq += 1
+            if t == 0:
+                self._episode_name[k] = f"w{self.worker_id}e{k}s{self._seq}"
+            key = self._key_of_frame[frame] = (self._episode_name[k], t)
+            acted = {"action": None, "log_prob": None, "value": None, "terminated": False, "truncated": False} \
+                if step is None else {
+                "action": b.actions[step].astype(np.float32), "log_prob": float(b.log_probs[step]),
+                "value": float(b.values[step]), "terminated": bool(b.terminated[step]),
+                "truncated": bool(b.truncated[step])}
+            records.append(StepRecord(
+                run_id=self.run_id, worker_id=self.worker_id, seq=self._seq, episode_id=key[0], t=t, state=state,
+                frame=self._local.frames.frames(np.array([frame]))[0], policy_version=version, **acted))
+        keys_t = [self._key_of_frame[int(f)] for f in frame_t.reshape(-1)]
+        keys_t1 = [self._key_of_frame[int(f)] for f in frame_t1.reshape(-1)]
+        oldest = self._local.frames.oldest  # forget frames the local FIFO no longer holds
+        self._key_of_frame = {f: key for f, key in self._key_of_frame.items() if f >= oldest}
         return keys_t, keys_t1, records
 
     def close(self) -> None:

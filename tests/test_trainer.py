@@ -92,7 +92,8 @@ def test_expert_states_never_train_vgaifo_so(ip_demos, tmp_path):
 def test_same_seed_same_run_other_seed_other_run(ip_demos, tmp_path):
     runs = [make_trainer("vgaifo-so", ip_demos, tmp_path / str(i), seed=s) for i, s in enumerate((5, 5, 6))]
     metrics = [[t._iteration() for _ in range(2)] for t in runs]
-    strip = lambda rows: [{k: v for k, v in r.items() if not k.startswith("time_")} for r in rows]  # noqa: E731
+    timed = lambda k: k.startswith("time_") or k.endswith("_per_s")  # noqa: E731
+    strip = lambda rows: [{k: v for k, v in r.items() if not timed(k)} for r in rows]  # noqa: E731
     assert strip(metrics[0]) == strip(metrics[1])
     assert_same_weights(weights(runs[0]), weights(runs[1]))
     assert strip(metrics[0]) != strip(metrics[2])
@@ -121,3 +122,20 @@ def test_restore_continues_counters_weights_and_curve(ip_demos, tmp_path):
     second.run()
     rows = [json.loads(line) for line in (tmp_path / METRICS_FILE).read_text().splitlines()]
     assert [r["iteration"] for r in rows] == [1, 2, 3, 4] and rows[-1]["env_steps"] == 1024
+
+
+def test_learner_throughput_by_hand():
+    from vgaifoso_core.trainer import learner_throughput
+
+    cfg = tiny_config("vgaifo-so")
+    ocfg, dcfg, steps = cfg.observer, cfg.discriminator, cfg.batch_steps
+    mb = min(dcfg.batch_size, steps)
+    got = learner_throughput(cfg, {"time_observer_train_s": 2.0, "time_discriminator_s": 0.5, "discriminator_loss": 0.7,
+                                   "time_ppo_s": 4.0, "ppo_policy_loss": 0.0})
+    assert got == pytest.approx({
+        "observer_samples_per_s": ocfg.epochs * ocfg.minibatches_per_epoch * ocfg.batch_size / 2.0,
+        "discriminator_samples_per_s": dcfg.epochs * 2 * (steps // mb) * mb / 0.5,
+        "policy_samples_per_s": cfg.ppo.epochs * steps / 4.0,
+    })
+    # no PPO update in a warm-up iteration, no discriminator for the constant control: no throughput
+    assert learner_throughput(cfg, {"time_ppo_s": 4.0, "time_reward_model_update_s": 0.1}) == {}

@@ -22,7 +22,11 @@ from .discriminator import Discriminator
 from .frames import stack_indices, stacks_to_channels
 from .observer import StateObserver, mean_l2_error
 from .replay import PairedReplay
+from .seeding import RoleSeeds
 from .tcn import TCNEmbedder
+
+OBSERVER_ALGOS = ("vgaifo-so", "control-untrained-d")
+"""Algorithms with a state observer (`ObserverRole`); the Ray runtime gives it a learner actor of its own."""
 
 
 @dataclass(frozen=True)
@@ -99,8 +103,9 @@ class ObserverRole:
     """
 
     def __init__(self, cfg: TrainConfig, state_dim: int, demo: DemoVideo, replay: PairedReplay, device: torch.device,
-                 analysis_states: ExpertStates | None = None):
+                 analysis_states: ExpertStates | None = None, seed: int = 0):
         self.cfg = cfg
+        self.generator = torch.Generator().manual_seed(seed)  # augmentation shifts; its own, wherever the role runs
         self.stack = cfg.env.frame_stack
         self.demo = demo
         self.replay = replay
@@ -111,15 +116,17 @@ class ObserverRole:
                 demo.num_frames, size=min(cfg.observer.analysis_frames, demo.num_frames), replace=False)
             self._analysis_idx = np.sort(pick)
 
-    def train(self, new_states: np.ndarray, rng: np.random.Generator, generator: torch.Generator) -> dict[str, float]:
-        """Fold the new states into the target statistics, then N_s epochs of minibatches from the FIFO."""
+    def train(self, new_states: np.ndarray, seed: int) -> dict[str, float]:
+        """Fold the new states into the target statistics, then N_s epochs of minibatches from the FIFO.
+        The sampling generator is made from `seed`, a number that crosses process lines as it is."""
+        rng = np.random.default_rng(seed)
         self.observer.observe_states(new_states)
         ocfg = self.cfg.observer
         losses = []
         for _ in range(ocfg.epochs * ocfg.minibatches_per_epoch):
             idx = self.replay.sample_indices(ocfg.batch_size, rng)
             frames = stacks_to_channels(self.replay.stacks(idx, self.stack))
-            losses.append(self.observer.train_step(frames, self.replay.states(idx), generator))
+            losses.append(self.observer.train_step(frames, self.replay.states(idx), self.generator))
         return {"observer_loss": float(np.mean(losses))}
 
     def predict_replay(self, indices: np.ndarray) -> np.ndarray:
@@ -142,10 +149,11 @@ class ObserverRole:
         return {"observer_l2_error_expert": mean_l2_error(pred, self.analysis_states.states[self._analysis_idx])}
 
     def state_dict(self) -> dict:
-        return self.observer.state_dict()
+        return {"observer": self.observer.state_dict(), "torch_generator": self.generator.get_state()}
 
     def load_state_dict(self, state: dict) -> None:
-        self.observer.load_state_dict(state)
+        self.observer.load_state_dict(state["observer"])
+        self.generator.set_state(state["torch_generator"])
 
 
 class VGAIfOSOReward(RewardModel):
@@ -164,7 +172,7 @@ class VGAIfOSOReward(RewardModel):
 
     def update(self, batch, rng, generator):
         t0 = time.perf_counter()
-        metrics = self.observer.train(batch.next_states, rng, generator)
+        metrics = self.observer.train(batch.next_states, int(rng.integers(2**63)))
         t1 = time.perf_counter()
         # The observer is frozen from here on: only predictions, no gradient steps, until next iteration.
         s_hat = self.observer.predict_replay(np.stack([batch.frame_t, batch.frame_t1]))
@@ -276,9 +284,9 @@ def make_reward_model(cfg: TrainConfig, state_dim: int, demo: DemoVideo, replay:
             raise ValueError("gaifo needs the expert's true states file beside the demos (it is the privileged baseline)")
         return GAIfOReward(cfg, expert_states, demo.episode_lengths, device)
     assert replay is not None, f"{cfg.algo} renders frames: pass the replay"
-    if cfg.algo in ("vgaifo-so", "control-untrained-d"):
+    if cfg.algo in OBSERVER_ALGOS:
         if observer is None:
-            observer = ObserverRole(cfg, state_dim, demo, replay, device, analysis_states=expert_states)
+            observer = ObserverRole(cfg, state_dim, demo, replay, device, expert_states, RoleSeeds.of(cfg.seed).observer)
         return VGAIfOSOReward(cfg, state_dim, demo, observer, device, train_discriminator=cfg.algo == "vgaifo-so")
     if cfg.algo == "vgaifo":
         return VGAIfOReward(cfg, demo, replay, device)

@@ -6,9 +6,17 @@ Every frame the imitator renders is stored once beside the true state it shows; 
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from .frames import FrameStore
+
+
+def uniform_ranks(u: np.ndarray, size: int) -> list[int]:
+    """Ranks (0 = oldest held) from uniforms in [0, 1). Every store samples this way (the Redis
+    script too), so the same generator draws the same records in one process and on Ray."""
+    return [min(math.floor(float(x) * size), size - 1) for x in u]
 
 
 class PairedReplay:
@@ -41,4 +49,4 @@ class PairedReplay:
 
     def sample_indices(self, batch_size: int, rng: np.random.Generator) -> np.ndarray:
         """Uniform over the frames held."""
-        return rng.integers(self.frames.oldest, self.frames.newest + 1, size=batch_size)
+        return self.frames.oldest + np.asarray(uniform_ranks(rng.random(batch_size), len(self.frames)), dtype=np.int64)

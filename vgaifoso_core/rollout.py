@@ -56,6 +56,11 @@ class RolloutCollector:
             assert frame is not None, "visual collection needs envs that render"
             self._frame[i] = self.replay.add(frame, state)
 
+    def episode_starts(self) -> list[tuple[int, int, np.ndarray]]:
+        """(env, replay index of its frame, state) of each env whose episode has not stepped yet:
+        its reset frame is held, but no transition shows it so far."""
+        return [(i, int(self._frame[i]), self._states[i].copy()) for i in range(len(self.envs)) if self._t[i] == 0]
+
     def collect(self, policy: Policy, steps: int, generator: torch.Generator | None = None) -> Rollout:
         n = len(self.envs)
         states = np.zeros((steps, n, self.state_dim))

@@ -3,9 +3,30 @@
 from __future__ import annotations
 
 import random
+from dataclasses import dataclass
 
 import numpy as np
 import torch
+
+
+@dataclass(frozen=True)
+class RoleSeeds:
+    """One seed per role of a run. Both engines seed each role from these, each role owning its
+    generators, so that one process and Ray (with one worker) draw the same numbers in the same
+    order and give the same losses."""
+
+    rollout: int
+    policy: int
+    reward: int
+    observer: int
+
+    @classmethod
+    def of(cls, seed: int) -> "RoleSeeds":
+        return cls(rollout=seed, policy=seed, reward=seed + 7, observer=seed + 11)
+
+    def worker(self, worker_id: int) -> int:
+        """Rollout worker `worker_id`'s seed (its envs take this plus their index)."""
+        return self.rollout + 1000 * worker_id
 
 
 def seed_everything(seed: int, torch_threads: int = 1) -> None:

@@ -24,12 +24,12 @@ from .config import TrainConfig
 from .demos import DemoVideo, ExpertStates
 from .envs import PairedEnv
 from .evaluation import random_return, run_episodes
-from .imitation import make_reward_model
+from .imitation import OBSERVER_ALGOS, ObserverRole, make_reward_model
 from .ppo import Policy, PPOLearner
 from .replay import PairedReplay
 from .returns import normalized_return
 from .rollout import RolloutCollector
-from .seeding import resolve_device, seed_everything
+from .seeding import RoleSeeds, resolve_device, seed_everything
 
 CHECKPOINT_FILE = "checkpoint.pt"
 POLICY_FILE = "policy.pt"
@@ -60,20 +60,31 @@ class SerialEngine:
 
     def __init__(self, cfg: TrainConfig, demo: DemoVideo, expert_states: ExpertStates | None, device: torch.device):
         self.cfg = cfg
-        envs = [PairedEnv(cfg.env, seed=cfg.seed + i, render=cfg.is_visual) for i in range(cfg.env.num_envs)]
+        seeds = RoleSeeds.of(cfg.seed)
+        envs = [PairedEnv(cfg.env, seed=seeds.rollout + i, render=cfg.is_visual) for i in range(cfg.env.num_envs)]
         state_dim, action_dim = envs[0].state_dim, envs[0].action_dim
         self.replay = None
         if cfg.is_visual:
             # Each step adds at most two frames (its own and a reset's): twice a batch always fits.
             capacity = max(cfg.observer.fifo_capacity, 2 * cfg.batch_steps + cfg.env.num_envs)
             self.replay = PairedReplay(capacity, envs[0].frame_shape, state_dim)
-        self.collector = RolloutCollector(envs, self.replay, seed=cfg.seed)
+        self.collector = RolloutCollector(envs, self.replay, seed=seeds.rollout)
+        # Each role is seeded and owns its generators as on Ray (services/learners.py), in the same order.
+        self.rollout_generator = torch.Generator().manual_seed(seeds.rollout)
+        seed_everything(seeds.policy, cfg.torch_threads)
         self.learner = PPOLearner(state_dim, action_dim, cfg.ppo, cfg.env.num_envs, device)
+        self.policy_generator = torch.Generator().manual_seed(seeds.policy)
         # Acting happens on the CPU beside the envs; the learner's weights are copied over after each update.
         self.acting = self.learner.policy if device.type == "cpu" else Policy(state_dim, action_dim, cfg.ppo)
-        self.rng = np.random.default_rng(cfg.seed)
-        self.generator = torch.Generator().manual_seed(cfg.seed)
-        self.reward_model = make_reward_model(cfg, state_dim, demo, self.replay, expert_states, device, self.rng)
+        observer = None
+        if cfg.algo in OBSERVER_ALGOS:
+            seed_everything(seeds.observer, cfg.torch_threads)
+            observer = ObserverRole(cfg, state_dim, demo, self.replay, device, expert_states, seeds.observer)
+        seed_everything(seeds.reward, cfg.torch_threads)
+        self.rng = np.random.default_rng(seeds.reward)
+        self.generator = torch.Generator().manual_seed(seeds.reward)
+        self.reward_model = make_reward_model(cfg, state_dim, demo, self.replay, expert_states, device, self.rng,
+                                              observer=observer)
 
     @property
     def policy(self) -> Policy:
@@ -87,7 +98,7 @@ class SerialEngine:
     def iterate(self, iteration: int) -> dict[str, float]:
         cfg = self.cfg
         t0 = time.perf_counter()
-        rollout = self.collector.collect(self.acting, cfg.ppo.rollout_steps, self.generator)
+        rollout = self.collector.collect(self.acting, cfg.ppo.rollout_steps, self.rollout_generator)
         t1 = time.perf_counter()
         metrics = dict(self.reward_model.update(rollout.transitions, self.rng, self.generator))
         t2 = time.perf_counter()
@@ -96,7 +107,8 @@ class SerialEngine:
         t3 = time.perf_counter()
         if iteration >= cfg.discriminator.warmup_iterations:
             progress = iteration / cfg.num_iterations
-            metrics.update({f"ppo_{k}": v for k, v in self.learner.update(rollout.batch, rewards, progress, self.generator).items()})
+            ppo_metrics = self.learner.update(rollout.batch, rewards, progress, self.policy_generator)
+            metrics.update({f"ppo_{k}": v for k, v in ppo_metrics.items()})
             if self.acting is not self.learner.policy:
                 self.acting.load_weights(self.learner.policy.weights())
         t4 = time.perf_counter()
@@ -108,7 +120,8 @@ class SerialEngine:
     def state_dict(self) -> dict:
         return {"learner": self.learner.state_dict(), "reward_model": self.reward_model.state_dict(),
                 "numpy_rng": self.rng.bit_generator.state, "torch_generator": self.generator.get_state(),
-                "env_steps": self.collector.total_steps}
+                "rollout_generator": self.rollout_generator.get_state(),
+                "policy_generator": self.policy_generator.get_state(), "env_steps": self.collector.total_steps}
 
     def load_state_dict(self, tree: dict) -> None:
         self.learner.load_state_dict(tree["learner"])
@@ -117,6 +130,8 @@ class SerialEngine:
         self.reward_model.load_state_dict(tree["reward_model"])
         self.rng.bit_generator.state = tree["numpy_rng"]
         self.generator.set_state(tree["torch_generator"])
+        self.rollout_generator.set_state(tree["rollout_generator"])
+        self.policy_generator.set_state(tree["policy_generator"])
         self.collector.total_steps = int(tree["env_steps"])
 
     def close(self) -> None:
@@ -129,6 +144,25 @@ def rollout_metrics(finished_episodes: list[tuple[float, int]], frames_rendered:
     if finished_episodes:
         out["train_episode_true_return"] = float(np.mean([r for r, _ in finished_episodes]))
         out["train_episode_length"] = float(np.mean([n for _, n in finished_episodes]))
+    return out
+
+
+def learner_throughput(cfg: TrainConfig, metrics: dict[str, float]) -> dict[str, float]:
+    """Samples per second each learner consumed this iteration, from its phase time: the observer's
+    (stack, state) pairs, the discriminator's imitator plus expert inputs, PPO's samples over all epochs."""
+    ocfg, dcfg, steps = cfg.observer, cfg.discriminator, cfg.batch_steps
+    work = {
+        "observer": ("time_observer_train_s", ocfg.epochs * ocfg.minibatches_per_epoch * ocfg.batch_size),
+        "discriminator": ("time_discriminator_s" if "time_discriminator_s" in metrics else "time_reward_model_update_s",
+                          dcfg.epochs * 2 * (steps // min(dcfg.batch_size, steps)) * min(dcfg.batch_size, steps)),
+        "policy": ("time_ppo_s", cfg.ppo.epochs * steps),
+    }
+    out = {}
+    for learner, (time_key, samples) in work.items():
+        seconds = metrics.get(time_key, 0.0)
+        if seconds > 0 and (learner != "policy" or "ppo_policy_loss" in metrics) and \
+                (learner != "discriminator" or "discriminator_loss" in metrics):
+            out[f"{learner}_samples_per_s"] = samples / seconds
     return out
 
 
@@ -154,6 +188,7 @@ class ImitationTrainer:
         self.last_eval: dict[str, float] = {}
         self.start_time = time.time()
         self.elapsed_before = 0.0
+        self._checkpoint_seconds: float | None = None
 
     @property
     def acting(self) -> Policy:
@@ -166,6 +201,9 @@ class ImitationTrainer:
         metrics = self.engine.iterate(self.iteration)
         self.iteration += 1
         metrics.update({"iteration": self.iteration, "env_steps": self.engine.env_steps})
+        metrics.update(learner_throughput(cfg, metrics))
+        if self._checkpoint_seconds is not None:  # the save after the previous iteration
+            metrics["time_checkpoint_s"], self._checkpoint_seconds = self._checkpoint_seconds, None
         if self.iteration % cfg.eval_every == 0 or self.iteration == cfg.num_iterations:
             t5 = time.perf_counter()
             metrics.update(self.evaluate(cfg.eval_episodes, seed=100_000 + self.iteration))
@@ -240,6 +278,7 @@ class ImitationTrainer:
 
     def save(self) -> None:
         """Full state for resuming, and the policy alone (small) for evaluation."""
+        start = time.perf_counter()
         save_checkpoint(self.out_dir / CHECKPOINT_FILE, {
             "config": config_mod.to_dict(self.cfg),
             "iteration": self.iteration,
@@ -248,6 +287,7 @@ class ImitationTrainer:
             "run_info": {"demonstrator_return": self.info.demonstrator_return, "random_return": self.info.random_return},
         })
         save_policy(self.out_dir / POLICY_FILE, self.engine.policy, self.cfg, self.info, self.engine.env_steps)
+        self._checkpoint_seconds = time.perf_counter() - start
 
     def restore(self, tree: dict) -> None:
         """Continue from a checkpoint; metrics logged after it (by a run killed later) are dropped,

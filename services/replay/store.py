@@ -9,7 +9,6 @@ the same semantics so that one conformance suite tests them both (tests/services
 
 from __future__ import annotations
 
-import math
 import re
 from abc import ABC, abstractmethod
 from collections.abc import Sequence
@@ -17,6 +16,8 @@ from typing import NamedTuple
 from urllib.parse import urlsplit
 
 import numpy as np
+
+from vgaifoso_core.replay import uniform_ranks  # noqa: F401  (re-exported: the stores sample with it)
 
 from .records import StepRecord
 
@@ -91,11 +92,6 @@ def check_batch(records: Sequence[StepRecord], run_id: str) -> None:
         keys.add(rec.key)
         if signature(rec) != first:
             raise ValueError(f"records of one batch differ in frame/state shape: {signature(rec)} vs {first}")
-
-
-def uniform_ranks(u: np.ndarray, size: int) -> list[int]:
-    """Ranks (0 = oldest held) from uniforms in [0, 1); computed the same way in the Redis script."""
-    return [min(math.floor(float(x) * size), size - 1) for x in u]
 
 
 def assemble(chains: list[list[StepRecord]], stack: int, frame_shape: tuple[int, ...], state_dim: int) -> StackBatch:

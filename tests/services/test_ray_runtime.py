@@ -24,14 +24,33 @@ def local_ray():
     ray.shutdown()
 
 
-def trainer(algo, ip_demos, out, **changes):
+def trainer(algo, ip_demos, out, runtime=RuntimeOptions(workers=2, envs_per_worker=1), **changes):
+    """A tiny run on Ray (`runtime`), or in one process with runtime=None."""
     cfg = tiny_config(algo, **changes)
     video = load_demo_video(ip_demos, expect=cfg.env)
     purpose = StatesPurpose.GAIFO_PRIVILEGED if algo == "gaifo" else StatesPurpose.OBSERVER_ANALYSIS
     states = load_expert_states(ip_demos, video, purpose)
-    runtime = RuntimeOptions(workers=2, envs_per_worker=1)
-    return ImitationTrainer(cfg, video, states, out, log=lambda _l: None,
-                            engine_factory=functools.partial(RayEngine, runtime=runtime))
+    factory = None if runtime is None else functools.partial(RayEngine, runtime=runtime)
+    return ImitationTrainer(cfg, video, states, out, log=lambda _l: None, engine_factory=factory)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("algo", ["vgaifo-so", "gaifo"])
+def test_serial_and_one_ray_worker_give_the_same_first_iteration(algo, ip_demos, tmp_path, local_ray):
+    """Same seed, same numbers: the roles are the same code, seeded the same way, drawing in the same
+    order, and the store samples the records an in-process replay would."""
+    serial = trainer(algo, ip_demos, tmp_path / "serial", runtime=None)
+    on_ray = trainer(algo, ip_demos, tmp_path / "ray", runtime=RuntimeOptions(workers=1, envs_per_worker=2))
+    first = [t._iteration() for t in (serial, on_ray)]
+    losses = [k for k in first[0] if k.endswith("_loss") or k.startswith(("discriminator_accuracy", "observer_l2"))]
+    assert {"discriminator_loss", "ppo_policy_loss", "ppo_value_loss"} <= set(losses)
+    if algo == "vgaifo-so":
+        assert {"observer_loss", "observer_l2_error_expert", "observer_l2_error_imitator"} <= set(losses)
+    for key in losses + ["imitation_reward_mean", "ppo_entropy", "ppo_approx_kl"]:
+        assert first[1][key] == pytest.approx(first[0][key], rel=1e-6, abs=1e-9), key
+    assert first[1]["env_steps"] == first[0]["env_steps"] == 256
+    serial.engine.close()
+    on_ray.engine.close()
 
 
 @pytest.mark.slow
