@@ -2,7 +2,7 @@
 
 `vgaifoso train` starts a local Ray (or joins `--address` / $RAY_ADDRESS), runs rollout workers and
 learner actors, serves Prometheus metrics, and writes the same run folder as the serial trainer.
-`--serial` runs everything in this process (tests, debugging).
+`--serial` runs everything in this process (tests, debugging), and serves the same metrics.
 """
 
 from __future__ import annotations
@@ -16,32 +16,22 @@ from vgaifoso_core import cli as core_cli
 
 
 def cmd_train(args: argparse.Namespace) -> int:
-    if args.serial:
-        return core_cli.cmd_train(args)
-    from .coordinator import RayEngine, RuntimeOptions
     from .metrics import MetricsExporter
 
-    address = args.address or os.environ.get("RAY_ADDRESS")
-    runtime = RuntimeOptions(address=address, replay=args.replay, workers=args.workers,
-                             envs_per_worker=args.envs_per_worker, run_id=uuid.uuid4().hex[:12])
+    run_id = uuid.uuid4().hex[:12]
     cfg = core_cli.resolve_config(args)
-    exporter = MetricsExporter(run=runtime.run_id, algo=cfg.algo, env=cfg.env.id)
+    exporter = MetricsExporter(run=run_id, algo=cfg.algo, env=cfg.env.id)
     port = exporter.start_http(args.metrics_host, args.metrics_port)
-    core_cli._log(f"metrics on http://{args.metrics_host}:{port}/metrics (run {runtime.run_id})")
-
-    def export(metrics: dict) -> None:
-        exporter.record_iteration(metrics)
-        if "policy_version" in metrics:
-            exporter.set_policy_version(int(metrics["policy_version"]))
-        for key, value in metrics.items():
-            if key.startswith("worker_") and key.endswith("_version_lag"):
-                exporter.set_worker_lag(int(key.split("_")[1]), int(value))
-        if "replay_records" in metrics:
-            exporter.set_replay(int(metrics["replay_records"]), int(metrics["replay_bytes"]))
-
+    core_cli._log(f"metrics on http://{args.metrics_host}:{port}/metrics (run {run_id})")
     try:
+        if args.serial:
+            return core_cli.cmd_train(args, listeners=[exporter.record_iteration])
+        from .coordinator import RayEngine, RuntimeOptions
+
+        runtime = RuntimeOptions(address=args.address or os.environ.get("RAY_ADDRESS"), replay=args.replay,
+                                 workers=args.workers, envs_per_worker=args.envs_per_worker, run_id=run_id)
         return core_cli.cmd_train(args, engine_factory=functools.partial(RayEngine, runtime=runtime),
-                                  listeners=[export], engine_kind="ray")
+                                  listeners=[exporter.record_iteration], engine_kind="ray")
     finally:
         exporter.stop()
 

@@ -18,6 +18,7 @@ runs in one process do not collide.
 from __future__ import annotations
 
 import math
+import re
 import threading
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -140,7 +141,13 @@ SPECS: tuple[MetricSpec, ...] = (
 
 # -- how the trainer's per-iteration dict maps onto metrics ---------------------------------------
 
-_CUMULATIVE_COUNTERS = {"env_steps": ENV_STEPS_TOTAL, "iteration": ITERATIONS_TOTAL}
+_CUMULATIVE_COUNTERS: dict[str, tuple[str, dict[str, str]]] = {
+    "env_steps": (ENV_STEPS_TOTAL, {}),
+    "iteration": (ITERATIONS_TOTAL, {}),
+    "actor_restarts": (ACTOR_RESTARTS_TOTAL, {"actor_kind": "rollout_worker"}),
+    "replay_records_lost": (REPLAY_RECORDS_LOST_TOTAL, {}),
+    "replay_rejected_records": (REPLAY_RECORDS_REJECTED_TOTAL, {}),
+}
 """Keys whose values are running totals: the counter advances by the difference to the last value."""
 _PER_ITERATION_COUNTERS = {"frames_rendered": FRAMES_RENDERED_TOTAL}
 """Keys whose values count this iteration only: the counter advances by the value."""
@@ -160,10 +167,16 @@ _GAUGES: dict[str, tuple[str, dict[str, str]]] = {
     "normalized_return": (EVAL_NORMALIZED_RETURN, {}),
     "eval_mean_return": (EVAL_MEAN_RETURN, {}),
     "wall_time_s": (RUN_WALL_SECONDS, {}),
+    "policy_version": (POLICY_VERSION, {}),
+    "replay_records": (REPLAY_RECORDS, {}),
+    "replay_bytes": (REPLAY_BYTES, {}),
+    **{f"{learner}_samples_per_s": (LEARNER_THROUGHPUT, {"learner": learner}) for learner in LEARNERS},
 }
 """Keys set as gauges, with the extra label values of their series."""
 _PHASE_KEYS = {f"time_{phase}_s": phase for phase in PHASES}
 """`time_<phase>_s` keys observed into the phase histogram."""
+_WORKER_LAG_KEY = re.compile(r"worker_(\d+)_version_lag")
+"""Per-worker version lag keys of the Ray engine, `worker_<id>_version_lag`."""
 
 
 def _as_float(value: object) -> float | None:
@@ -205,6 +218,7 @@ class MetricsExporter:
             self._child(name)
         for learner in LEARNERS:
             self._child(LEARNER_UPDATES_SKIPPED_TOTAL, learner=learner)
+        self._child(ACTOR_RESTARTS_TOTAL, actor_kind="rollout_worker")
         for phase in PHASES:
             self._child(ITERATION_PHASE_SECONDS, phase=phase)
         self._last_cumulative: dict[str, float] = {}
@@ -227,14 +241,14 @@ class MetricsExporter:
         values = {k: v for k, v in ((k, _as_float(v)) for k, v in metrics.items()) if v is not None}
         with self._lock:
             steps_delta: float | None = None
-            for key, name in _CUMULATIVE_COUNTERS.items():
+            for key, (name, labels) in _CUMULATIVE_COUNTERS.items():
                 value = values.get(key)
                 if value is None or not math.isfinite(value) or value < 0:
                     continue
                 last = self._last_cumulative.get(key)
                 delta = value if last is None else max(value - last, 0.0)
                 self._last_cumulative[key] = value
-                self._child(name).inc(delta)
+                self._child(name, **labels).inc(delta)
                 if key == "env_steps" and last is not None and value >= last:
                     steps_delta = delta
         for key, name in _PER_ITERATION_COUNTERS.items():
@@ -244,6 +258,13 @@ class MetricsExporter:
         for key, (name, labels) in _GAUGES.items():
             if key in values:
                 self._child(name, **labels).set(values[key])  # NaN shows as NaN: a diverging loss is news
+        for key, value in values.items():
+            match = _WORKER_LAG_KEY.fullmatch(key)
+            if match and math.isfinite(value):
+                self.set_worker_lag(match.group(1), int(value))
+        if "time_discriminator_s" not in values and "time_reward_model_update_s" in values:
+            # algorithms without an observer: the reward model's update is the discriminator's
+            values["time_discriminator_s"] = values["time_reward_model_update_s"]
         for key, phase in _PHASE_KEYS.items():
             seconds = values.get(key)
             if seconds is not None and math.isfinite(seconds) and seconds >= 0:

@@ -107,6 +107,30 @@ def test_scrape_after_two_iterations(exporter):
     assert s[key(m.ROLLOUT_THROUGHPUT)] == pytest.approx(256 / 4.0)
 
 
+def test_engine_keys_reach_their_metrics(exporter):
+    """The Ray engine's per-iteration keys: running totals become counters, the rest gauges."""
+    base = {"env_steps": 512, "iteration": 1, "policy_version": 1, "worker_0_version_lag": 1,
+            "worker_1_version_lag": 2, "replay_records": 600, "replay_bytes": 7_000_000, "actor_restarts": 0,
+            "replay_records_lost": 0, "replay_rejected_records": 0, "observer_samples_per_s": 900.0,
+            "discriminator_samples_per_s": 4000.0, "policy_samples_per_s": 8000.0,
+            "time_reward_model_update_s": 0.5, "time_checkpoint_s": 0.05}
+    exporter.record_iteration(base)
+    exporter.record_iteration(base | {"env_steps": 1024, "iteration": 2, "policy_version": 2, "actor_restarts": 2,
+                                      "replay_records_lost": 256, "replay_rejected_records": 3})
+    s = scrape(exporter.start_http())
+    assert s[key(m.POLICY_VERSION)] == 2
+    assert (s[key(m.WORKER_VERSION_LAG, worker="0")], s[key(m.WORKER_VERSION_LAG, worker="1")]) == (1, 2)
+    assert (s[key(m.REPLAY_RECORDS)], s[key(m.REPLAY_BYTES)]) == (600, 7_000_000)
+    assert s[key(m.ACTOR_RESTARTS_TOTAL, actor_kind="rollout_worker")] == 2
+    assert s[key(m.REPLAY_RECORDS_LOST_TOTAL)] == 256
+    assert s[key(m.REPLAY_RECORDS_REJECTED_TOTAL)] == 3
+    assert s[key(m.LEARNER_THROUGHPUT, learner="observer")] == 900
+    assert s[key(m.LEARNER_THROUGHPUT, learner="policy")] == 8000
+    # no separate discriminator time (an algorithm without observer): the reward model's update counts
+    assert s[key(m.ITERATION_PHASE_SECONDS + "_sum", phase="discriminator")] == pytest.approx(1.0)
+    assert s[key(m.ITERATION_PHASE_SECONDS + "_count", phase="checkpoint")] == 2
+
+
 def test_service_events(exporter):
     exporter.set_policy_version(7)
     exporter.set_worker_lag(0, 1)
