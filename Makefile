@@ -15,8 +15,11 @@ PYTEST_ARGS ?=
 
 .PHONY: run test setup system-packages clean bench
 
+# The main job on a local Ray: 2 rollout workers x 2 envs, the embedded replay store, metrics on a free port.
+# `--serial` instead runs the same algorithm in this one process.
 run: setup
-	$(BIN)/vgaifoso train --serial --algo vgaifo-so --env InvertedPendulum-v5 --config configs/main.toml --out runs/main-$$(date +%Y%m%d-%H%M%S)
+	$(BIN)/vgaifoso train --algo vgaifo-so --env InvertedPendulum-v5 --config configs/main.toml \
+	  --workers 2 --envs-per-worker 2 --out runs/main-$$(date +%Y%m%d-%H%M%S)
 
 test: setup
 	$(BIN)/python -m pytest $(PYTEST_ARGS)
