@@ -8,6 +8,7 @@ import signal
 
 import numpy as np
 import pytest
+import torch
 
 ray = pytest.importorskip("ray")
 
@@ -82,3 +83,45 @@ def test_killed_worker_is_restarted_and_counted(ip_demos, tmp_path, local_ray):
     assert metrics["actor_restarts"] >= 1 and metrics["env_steps"] == 512
     assert ray.get(t.engine.workers[0].pid.remote()) != pid
     t.engine.close()
+
+
+def assert_same_tree(a, b, path="engine"):
+    """Nested checkpoint trees equal leaf by leaf: tensors and arrays exactly, the rest by ==."""
+    if isinstance(a, dict):
+        assert isinstance(b, dict) and a.keys() == b.keys(), path
+        for k in a:
+            assert_same_tree(a[k], b[k], f"{path}.{k}")
+    elif isinstance(a, (list, tuple)):
+        assert len(a) == len(b), path
+        for i, (x, y) in enumerate(zip(a, b)):
+            assert_same_tree(x, y, f"{path}[{i}]")
+    elif isinstance(a, torch.Tensor):
+        assert torch.equal(a, b), path
+    elif isinstance(a, np.ndarray):
+        assert np.array_equal(a, b), path
+    else:
+        assert a == b, path
+
+
+@pytest.mark.slow
+def test_ray_run_resumes_with_its_counters_weights_and_optimizers(ip_demos, tmp_path, local_ray):
+    """A killed coordinator's run continues from the checkpoint: learners, observer, normalizers,
+    optimizers, generators and counters all come back as saved; the next iteration follows on."""
+    from vgaifoso_core.checkpoint import load_checkpoint
+
+    first = trainer("vgaifo-so", ip_demos, tmp_path)
+    first._iteration()
+    first._iteration()
+    first.save()
+    first.engine.close()  # the coordinator is gone; its actors with it
+    saved = load_checkpoint(tmp_path / "checkpoint.pt")
+
+    second = trainer("vgaifo-so", ip_demos, tmp_path)
+    second.restore(saved)
+    assert (second.iteration, second.engine.env_steps, second.engine.weights.version) == (2, 512, 2)
+    assert_same_tree(second.engine.state_dict(), saved["engine"])
+    assert "observer" in saved["engine"]["reward_learner"]["model"]  # the observer learner's state rode along
+    third = second._iteration()
+    assert (third["iteration"], third["env_steps"], third["policy_version"]) == (3, 768, 3)
+    assert third["worker_0_version_lag"] == 1  # the restarted workers act with the restored weights
+    second.engine.close()
