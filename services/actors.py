@@ -7,7 +7,7 @@ call, counts the restart, and asks the new incarnation again.
 Resources: a rollout worker reserves one CPU (it works the whole time); the learners reserve none,
 since they run while the workers wait for the next weights (the phases alternate), and otherwise
 a 2-core machine could not place 2 workers and 3 learners at all. Learners take a GPU share where the
-cluster has GPUs (`coordinator._gpus_per_learner`).
+cluster has GPUs (`coordinator.gpus_per_learner`).
 """
 
 from __future__ import annotations

@@ -60,16 +60,17 @@ def ensure_ray(address: str | None) -> bool:
     return True
 
 
-def _gpus_per_learner(learners: int) -> float:
-    """A share of one GPU per learner, so that all of them fit on a single-GPU machine."""
-    gpus = ray.cluster_resources().get("GPU", 0)
-    return min(1.0, gpus / learners) if gpus >= 1 else 0.0
+def gpus_per_learner(cluster_gpus: float, learners: int) -> float:
+    """A GPU per learner where there are enough, else an equal share, so that all learners fit on
+    a single-GPU machine; none on a CPU cluster. Rollout workers never take one (MuJoCo steps on
+    the CPU; with MUJOCO_GL=egl, rendering uses the GPU without reserving it)."""
+    return min(1.0, cluster_gpus / learners) if cluster_gpus >= 1 else 0.0
 
 
-def _cpus_per_worker(workers: int) -> float:
+def cpus_per_worker(cluster_cpus: float, workers: int) -> float:
     """One CPU per rollout worker, or an equal share where the cluster has fewer CPUs than workers
     (an actor that cannot be placed would make the first call wait forever)."""
-    return min(1.0, ray.cluster_resources().get("CPU", 1) / workers)
+    return min(1.0, cluster_cpus / workers)
 
 
 class RayEngine:
@@ -89,13 +90,14 @@ class RayEngine:
         if runtime.replay is None and cfg.is_visual:
             self._replay_actor = ReplayActor.remote(capacity, self.run_id)
         self.store = StoreSpec(runtime.replay, self.run_id, capacity, self._replay_actor)
-        cpus = _cpus_per_worker(runtime.workers)
+        resources = ray.cluster_resources()
+        cpus = cpus_per_worker(resources.get("CPU", 1), runtime.workers)
         seeds = RoleSeeds.of(cfg.seed)
         self.workers = [RolloutWorkerActor.options(num_cpus=cpus).remote(i, worker_cfg, self.store, self.run_id,
                                                                           seeds.worker(i))
                         for i in range(runtime.workers)]
         self.state_dim, self.action_dim = ray.get(self.workers[0].spaces.remote())
-        gpus = _gpus_per_learner(3 if cfg.algo in OBSERVER_ALGOS else 2)
+        gpus = gpus_per_learner(resources.get("GPU", 0), 3 if cfg.algo in OBSERVER_ALGOS else 2)
         self.policy_learner = PolicyLearnerActor.options(num_gpus=gpus).remote(
             self.cfg, self.state_dim, self.action_dim, self.cfg.env.num_envs, seeds.policy)
         # VGAIfO-SO's observer is a learner of its own; the discriminator learner asks it for predictions.

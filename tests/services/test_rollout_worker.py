@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from conftest import tiny_config
-from services.coordinator import assemble
+from services.coordinator import assemble, cpus_per_worker, gpus_per_learner
 from services.learners import RewardLearner
 from services.replay import EmbeddedStore
 from services.rollout_worker import RolloutWorker
@@ -105,3 +105,14 @@ def test_discriminator_learner_with_a_separate_observer_learner(ip_demos):
     keys = transitions.keys_t1
     s_hat = observer.predict_keys(keys, (len(keys),))
     np.testing.assert_allclose(learner.model._imitator_inputs[:, s_hat.shape[1]:], s_hat)
+
+
+def test_resource_shares_fit_the_cluster():
+    # a GPU each where there are enough; shares of one GPU on a single-GPU machine; none without GPUs
+    assert gpus_per_learner(8, 3) == 1.0
+    assert gpus_per_learner(1, 3) == pytest.approx(1 / 3)
+    assert gpus_per_learner(2, 3) == pytest.approx(2 / 3)
+    assert gpus_per_learner(0, 3) == 0.0
+    # a CPU each, or equal shares when workers outnumber CPUs (else the last ones are never placed)
+    assert cpus_per_worker(16, 4) == 1.0
+    assert cpus_per_worker(2, 4) == 0.5
