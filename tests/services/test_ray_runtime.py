@@ -13,6 +13,7 @@ import torch
 ray = pytest.importorskip("ray")
 
 from conftest import tiny_config  # noqa: E402
+from replay_fixtures import redis_launcher, redis_server  # noqa: E402, F401  (pytest fixtures)
 from services.coordinator import RayEngine, RuntimeOptions  # noqa: E402
 from vgaifoso_core.demos import StatesPurpose, load_demo_video, load_expert_states  # noqa: E402
 from vgaifoso_core.trainer import ImitationTrainer  # noqa: E402
@@ -125,3 +126,23 @@ def test_ray_run_resumes_with_its_counters_weights_and_optimizers(ip_demos, tmp_
     assert (third["iteration"], third["env_steps"], third["policy_version"]) == (3, 768, 3)
     assert third["worker_0_version_lag"] == 1  # the restarted workers act with the restored weights
     second.engine.close()
+
+
+@pytest.mark.slow
+def test_ray_run_on_the_redis_store(ip_demos, tmp_path, local_ray, redis_server):
+    """Workers write to Redis, the observer and discriminator learners read from it; the records
+    are there under the run's namespace, one per rendered frame."""
+    from services.replay import open_store
+
+    runtime = RuntimeOptions(workers=2, envs_per_worker=1, replay=redis_server.url, run_id="rayredis")
+    t = trainer("vgaifo-so", ip_demos, tmp_path, runtime=runtime)
+    first = t._iteration()
+    second = t._iteration()
+    assert np.isfinite(second["observer_loss"]) and np.isfinite(second["discriminator_loss"])
+    # every frame rendered in the two collections, and each env's first reset frame (made before them)
+    frames = first["frames_rendered"] + second["frames_rendered"] + 2
+    assert second["replay_records"] == frames
+    store = open_store(redis_server.url, "rayredis", t.engine.store.capacity)
+    assert len(store) == frames and store.latest_seq(0) is not None and store.latest_seq(1) is not None
+    store.clear()
+    t.engine.close()
