@@ -1,12 +1,17 @@
-"""Put and sample throughput of the replay store backends, embedded and Redis, in one run.
+"""Write and sample throughput of the replay store backends, against raw Redis in the same run.
 
 Records are what a rollout worker writes: one 64x64x3 frame, an 11-dim state, a 3-dim action.
-Puts go in batches (one script call each for Redis) into a store of half the records' count, so
-the second half of the puts also evicts; sampling draws 3-frame stacks. Without --redis a private
-redis-server is started on a free loopback port (and stopped by its pid at the end).
+Each repeat measures, back to back on one private redis-server (or --redis URL):
+  raw-set     pipelined SETs of the records' encoded bytes, 256 per round trip (the write ceiling);
+  put         RedisStore.put of the same records in batches of 256 (encoding, dedupe, index
+              included), into a store that holds them all; `put-evict` into one of half that size;
+  raw-get     pipelined GETs of 3 * 256 random records' bytes per round trip (the read ceiling);
+  sample      RedisStore.sample_stacks(256, stack=3): drawn, read and decoded 3-frame stacks;
+and the embedded store's put and sample for reference. Repeats alternate, medians are reported
+(these machines are noisy), and the ratios are of medians from the same run.
 
-    python benchmarks/replay_bench.py                       # 4000 records, batches of 256
-    python benchmarks/replay_bench.py --redis redis://:pw@127.0.0.1:6380/0 --records 20000 --json
+    python benchmarks/replay_bench.py                     # 4096 records, 5 repeats
+    python benchmarks/replay_bench.py --records 20000 --json
 """
 
 from __future__ import annotations
@@ -16,16 +21,17 @@ import json
 import secrets
 import shutil
 import socket
+import statistics
 import subprocess
 import tempfile
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager, nullcontext
 
 import numpy as np
 import redis
 
-from services.replay import ReplayStore, StepRecord, encode_record, open_store
+from services.replay import StepRecord, encode_record, open_store
 
 
 def make_records(run_id: str, count: int, size: int, workers: int = 4, episode_length: int = 200) -> list[StepRecord]:
@@ -46,29 +52,9 @@ def make_records(run_id: str, count: int, size: int, workers: int = 4, episode_l
     return out
 
 
-def bench(store: ReplayStore, records: list[StepRecord], batch: int, samples: int, sample_batch: int) -> dict[str, float]:
-    record_mb = len(encode_record(records[0])) / 1e6
-    start = time.perf_counter()
-    for i in range(0, len(records), batch):
-        store.put(records[i:i + batch])
-    put_s = time.perf_counter() - start
-    rng = np.random.default_rng(1)
-    stack_mb = 3 * records[0].frame.nbytes / 1e6
-    store.sample_stacks(sample_batch, 3, rng)  # warm-up (loads the script)
-    start = time.perf_counter()
-    for _ in range(samples):
-        store.sample_stacks(sample_batch, 3, rng)
-    sample_s = time.perf_counter() - start
-    drawn = samples * sample_batch
-    return {
-        "put_records_per_s": len(records) / put_s, "put_mb_per_s": len(records) * record_mb / put_s,
-        "sample_stacks_per_s": drawn / sample_s, "sample_mb_per_s": drawn * stack_mb / sample_s,
-    }
-
-
 @contextmanager
 def private_redis() -> Iterator[str]:
-    """A throwaway redis-server like the deployed one (noeviction, no persistence)."""
+    """A throwaway redis-server like the deployed one (noeviction, no persistence), stopped by its pid."""
     binary = shutil.which("redis-server")
     if binary is None:
         raise SystemExit("redis-server not found: install it (apt-get install redis-server) or pass --redis URL")
@@ -78,7 +64,7 @@ def private_redis() -> Iterator[str]:
     password = secrets.token_hex(8)
     with tempfile.TemporaryDirectory() as directory:
         proc = subprocess.Popen(
-            [binary, "--port", str(port), "--bind", "127.0.0.1", "--requirepass", password, "--maxmemory", "1gb",
+            [binary, "--port", str(port), "--bind", "127.0.0.1", "--requirepass", password, "--maxmemory", "2gb",
              "--maxmemory-policy", "noeviction", "--save", "", "--appendonly", "no", "--dir", directory],
             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
         )
@@ -97,39 +83,114 @@ def private_redis() -> Iterator[str]:
             proc.wait(timeout=10)
 
 
+def rate(count: int, fn: Callable[[], None]) -> float:
+    """count / seconds that fn() took."""
+    start = time.perf_counter()
+    fn()
+    return count / (time.perf_counter() - start)
+
+
+class Bench:
+    """One set of records and the measurements over them; each method returns items per second."""
+
+    def __init__(self, url: str, records: list[StepRecord], batch: int, samples: int, sample_batch: int):
+        self.url, self.records, self.batch = url, records, batch
+        self.samples, self.sample_batch = samples, sample_batch
+        self.blobs = [encode_record(rec) for rec in records]
+        self.client = redis.Redis.from_url(url)
+
+    def raw_set(self) -> float:
+        def run() -> None:
+            for start in range(0, len(self.blobs), self.batch):
+                pipe = self.client.pipeline(transaction=False)
+                for i, blob in enumerate(self.blobs[start:start + self.batch], start):
+                    pipe.set(f"raw:{i}", blob)
+                pipe.execute()
+        return rate(len(self.blobs), run)
+
+    def raw_get(self) -> float:
+        rng = np.random.default_rng(2)
+        per_call = 3 * self.sample_batch  # the records behind one batch of 3-frame stacks
+
+        def run() -> None:
+            for _ in range(self.samples):
+                pipe = self.client.pipeline(transaction=False)
+                for i in rng.integers(0, len(self.blobs), per_call):
+                    pipe.get(f"raw:{i}")
+                pipe.execute()
+        return rate(self.samples * per_call, run)
+
+    def put(self, backend: str, capacity: int) -> tuple[float, object]:
+        run_id = self.records[0].run_id
+        store = open_store(backend, run_id, capacity)
+        store.clear()
+
+        def run() -> None:
+            for start in range(0, len(self.records), self.batch):
+                store.put(self.records[start:start + self.batch])
+        return rate(len(self.records), run), store
+
+    def sample(self, store) -> float:
+        rng = np.random.default_rng(1)
+        store.sample_stacks(self.sample_batch, 3, rng)  # warm-up
+
+        def run() -> None:
+            for _ in range(self.samples):
+                store.sample_stacks(self.sample_batch, 3, rng)
+        return rate(self.samples * self.sample_batch, run)
+
+    def repeat(self) -> dict[str, float]:
+        n = len(self.records)
+        out = {"raw_set_records_per_s": self.raw_set(), "raw_get_records_per_s": self.raw_get()}
+        self.client.delete(*(f"raw:{i}" for i in range(n)))
+        out["put_records_per_s"], store = self.put(self.url, n)
+        out["sample_stacks_per_s"] = self.sample(store)
+        store.clear()
+        out["put_evict_records_per_s"], store = self.put(self.url, n // 2)
+        store.clear()
+        store.close()
+        out["embedded_put_records_per_s"], store = self.put("embedded", n)
+        out["embedded_sample_stacks_per_s"] = self.sample(store)
+        return out
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--redis", help="Redis URL to use instead of a private server")
-    parser.add_argument("--records", type=int, default=4000)
+    parser.add_argument("--redis", help="Redis URL to use instead of a private server (keys 'raw:*' are overwritten)")
+    parser.add_argument("--records", type=int, default=4096)
     parser.add_argument("--batch", type=int, default=256, help="records per put")
-    parser.add_argument("--samples", type=int, default=20, help="sample_stacks calls")
+    parser.add_argument("--samples", type=int, default=20, help="sample_stacks calls per repeat")
     parser.add_argument("--sample-batch", type=int, default=256)
     parser.add_argument("--size", type=int, default=64, help="frame height and width")
+    parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args()
 
-    run_id = f"bench-{secrets.token_hex(4)}"
-    records = make_records(run_id, args.records, args.size)
-    results = {}
-    with open_store("embedded", run_id, args.records // 2) as store:
-        results["embedded"] = bench(store, records, args.batch, args.samples, args.sample_batch)
+    records = make_records(f"bench-{secrets.token_hex(4)}", args.records, args.size)
     with private_redis() if args.redis is None else nullcontext(args.redis) as url:
-        with open_store(url, run_id, args.records // 2) as store:
-            try:
-                results["redis"] = bench(store, records, args.batch, args.samples, args.sample_batch)
-            finally:
-                store.clear()
-    ratios = {k: results["embedded"][k] / results["redis"][k] for k in results["redis"]}
+        bench = Bench(url, records, args.batch, args.samples, args.sample_batch)
+        runs = [bench.repeat() for _ in range(args.repeats)]
+    med = {k: statistics.median(r[k] for r in runs) for k in runs[0]}
+    record_bytes = len(bench.blobs[0])
+    summary = {
+        "put_over_raw_set": med["put_records_per_s"] / med["raw_set_records_per_s"],
+        "put_evict_over_raw_set": med["put_evict_records_per_s"] / med["raw_set_records_per_s"],
+        # a stack of 3 frames reads 3 records (fewer at an episode's start, padded)
+        "sample_records_per_s": 3 * med["sample_stacks_per_s"],
+        "sample_over_raw_get": 3 * med["sample_stacks_per_s"] / med["raw_get_records_per_s"],
+    }
     if args.json:
-        print(json.dumps({"results": results, "embedded_over_redis": ratios, "args": vars(args)}, indent=2))
+        print(json.dumps({"median": med, "summary": summary, "repeats": runs, "record_bytes": record_bytes,
+                          "args": vars(args)}, indent=2))
         return
-    print(f"{args.records} records of a {args.size}x{args.size}x3 frame, puts of {args.batch}, "
-          f"{args.samples} x sample_stacks({args.sample_batch}, stack=3)")
-    print(f"{'':10} {'put rec/s':>11} {'put MB/s':>9} {'stacks/s':>10} {'sample MB/s':>12}")
-    for name, r in results.items():
-        print(f"{name:10} {r['put_records_per_s']:11.0f} {r['put_mb_per_s']:9.1f} "
-              f"{r['sample_stacks_per_s']:10.0f} {r['sample_mb_per_s']:12.1f}")
-    print(f"{'emb/redis':10} {ratios['put_records_per_s']:10.1f}x {'':9} {ratios['sample_stacks_per_s']:9.1f}x")
+    print(f"{args.records} records of {record_bytes} bytes (a {args.size}x{args.size}x3 frame), puts of {args.batch}, "
+          f"{args.samples} x sample_stacks({args.sample_batch}, stack=3); median of {args.repeats} repeats")
+    for key, value in med.items():
+        print(f"  {key:32} {value:12.0f}")
+    print(f"  put / raw SET                    {summary['put_over_raw_set']:12.2f}   (target >= 0.6)")
+    print(f"  put with eviction / raw SET      {summary['put_evict_over_raw_set']:12.2f}")
+    print(f"  sampled records/s                {summary['sample_records_per_s']:12.0f}   (target >= 50000)")
+    print(f"  sampled records / raw GET        {summary['sample_over_raw_get']:12.2f}")
 
 
 if __name__ == "__main__":

@@ -9,9 +9,12 @@ share one cluster slot, so the scripts below stay valid on a cluster):
   bytes, counter        encoded bytes held; insertions so far (the next score)
   meta                  hash: "signature" (frame shape | state size) every record must share
 
-A put is one Lua script call (one round trip, atomic): dedupe by seq, write, index, evict the
-oldest beyond capacity. A sample is one read-only script call that draws ranks and returns each
-stack's frames from the same snapshot, so no eviction can fall between choosing and reading.
+A put is two round trips: one reads each worker's latest seq (dedupe of a retried batch) and checks
+the new keys are free; then one MULTI/EXEC transaction SETs the fresh records' bytes as native
+commands and runs a script that indexes them and evicts the oldest beyond capacity, so readers see
+all of a batch or none of it. A sample is a read-only script that maps uniforms to members, then one
+MGET of each stack's records; a record evicted in between reads as absent (the stack is cut there,
+as at an episode's start, or the row is drawn again).
 The server should run with `maxmemory-policy noeviction`: Redis then refuses a write script
 outright when full, which surfaces as StoreFullError instead of silently lost records.
 """
@@ -25,7 +28,7 @@ from typing import Any, TypeVar
 import numpy as np
 import redis
 from redis.backoff import NoBackoff
-from redis.exceptions import AuthenticationError, OutOfMemoryError, ResponseError
+from redis.exceptions import AuthenticationError, OutOfMemoryError
 from redis.retry import Retry
 
 from .records import DEFAULT_MAX_RECORD_BYTES, RecordError, StepRecord, decode_record, encode_record
@@ -36,44 +39,22 @@ from .store import (
 
 T = TypeVar("T")
 
-_PUT = """#!lua
+_INDEX = """#!lua
 local capacity, limit = tonumber(ARGV[1]), tonumber(ARGV[2])
 local sig, prefix, n = ARGV[3], ARGV[4], tonumber(ARGV[5])
 local index, seqs, nbytes, counter, meta = KEYS[1], KEYS[2], KEYS[3], KEYS[4], KEYS[5]
-local fresh, latest = {}, {}
 if n > 0 then
-  local held = redis.call('HGET', meta, 'signature')
-  if held and held ~= sig then
-    return redis.error_reply('VGAIFOSO_SHAPE store holds ' .. held .. ' records, batch has ' .. sig)
-  end
+  local score = redis.call('INCRBY', counter, n) - n
+  local added = 0
   for i = 0, n - 1 do
-    local w, s = ARGV[6 + 4 * i], ARGV[7 + 4 * i]
-    local last = latest[w]
-    if last == nil then last = redis.call('HGET', seqs, w) or '-1' end
-    if tonumber(s) > tonumber(last) then
-      if redis.call('EXISTS', prefix .. ARGV[8 + 4 * i]) == 1 then
-        return redis.error_reply('VGAIFOSO_EXISTS ' .. ARGV[8 + 4 * i])
-      end
-      fresh[#fresh + 1] = i
-      latest[w] = s
-    else
-      latest[w] = last
-    end
+    score = score + 1
+    redis.call('ZADD', index, score, ARGV[6 + 4 * i])
+    added = added + tonumber(ARGV[9 + 4 * i])
+    local w, s = ARGV[7 + 4 * i], ARGV[8 + 4 * i]
+    if tonumber(s) > tonumber(redis.call('HGET', seqs, w) or '-1') then redis.call('HSET', seqs, w, s) end
   end
-  if #fresh > 0 then
-    local score = redis.call('INCRBY', counter, #fresh) - #fresh
-    local added = 0
-    for _, i in ipairs(fresh) do
-      local member, value = ARGV[8 + 4 * i], ARGV[9 + 4 * i]
-      score = score + 1
-      redis.call('SET', prefix .. member, value)
-      redis.call('ZADD', index, score, member)
-      added = added + string.len(value)
-    end
-    redis.call('INCRBY', nbytes, added)
-    for w, s in pairs(latest) do redis.call('HSET', seqs, w, s) end
-    if not held then redis.call('HSET', meta, 'signature', sig) end
-  end
+  redis.call('INCRBY', nbytes, added)
+  redis.call('HSETNX', meta, 'signature', sig)
 end
 local size = redis.call('ZCARD', index)
 local excess = math.min(size - capacity, limit)
@@ -89,44 +70,26 @@ if excess > 0 then
 else
   excess = 0
 end
-return {#fresh, n - #fresh, excess, size}
+return {excess, size}
 """
-"""KEYS: index, seq, bytes, counter, meta. ARGV: capacity, eviction limit, signature, record key
-prefix, n, then per record: worker_id, seq, member, value. Returns {new, duplicates, evicted, size}."""
+"""Indexes records whose values the same transaction has just SET (the bytes never enter Lua, which
+copies every argument: passing 12 kB frames through the script halved the write rate). KEYS: index,
+seq, bytes, counter, meta. ARGV: capacity, eviction limit, signature, record key prefix, n, then
+per record: member, worker_id, seq, value length. Evicts the oldest beyond capacity. Returns
+{evicted, size}."""
 
-_READ = """#!lua flags=no-writes
-local prefix, stack, mode = ARGV[1], tonumber(ARGV[2]), ARGV[3]
-local out, size = {}, 0
-if mode == 'u' then
-  size = redis.call('ZCARD', KEYS[1])
-  if size == 0 then return out end
-end
-for i = 4, #ARGV do
-  local member = ARGV[i]
-  if mode == 'u' then
-    local rank = math.min(math.floor(tonumber(ARGV[i]) * size), size - 1)
-    member = redis.call('ZRANGE', KEYS[1], rank, rank)[1] or ''
-  end
-  out[#out + 1] = member
-  local found = 0
-  local episode, t = string.match(member, '^(.*):(%d+)$')
-  if episode then
-    t = tonumber(t)
-    for j = 0, math.min(stack - 1, t) do
-      local value = redis.pcall('GET', prefix .. episode .. ':' .. (t - j))
-      if type(value) == 'table' then value = '!' end  -- wrong key type: reads as a corrupt record
-      if not value then break end  -- evicted: an episode's held frames are a suffix of it
-      out[#out + 1] = value
-      found = found + 1
-    end
-  end
-  for j = found + 1, stack do out[#out + 1] = false end
+_RANKS = """#!lua flags=no-writes
+local size = redis.call('ZCARD', KEYS[1])
+local out = {}
+if size == 0 then return out end
+for i = 1, #ARGV do
+  local rank = math.min(math.floor(tonumber(ARGV[i]) * size), size - 1)
+  out[i] = redis.call('ZRANGE', KEYS[1], rank, rank)[1] or ''
 end
 return out
 """
-"""KEYS: index. ARGV: record key prefix, stack, mode ('u': uniforms in [0, 1) follow, each mapped to
-rank floor(u * size) as store.uniform_ranks does; 'k': members follow). Returns per row: the member,
-then `stack` values newest first, nil past the frames held."""
+"""KEYS: index. ARGV: uniforms in [0, 1), each mapped to rank floor(u * size) as uniform_ranks does.
+Returns the members at those ranks ({} when the store is empty)."""
 
 _SCRIPT_ROWS = 512
 """Rows per script call, which bounds how long one call blocks the server (about 6 MB per 512)."""
@@ -176,8 +139,8 @@ class RedisStore(ReplayStore):
         )
         kwargs = self._client.connection_pool.connection_kwargs
         self.where = f"{kwargs.get('host', kwargs.get('path', '?'))}:{kwargs.get('port', '')}/{kwargs.get('db', 0)}"
-        self._put_script = self._client.register_script(_PUT)
-        self._read_script = self._client.register_script(_READ)
+        self._index_script = self._client.register_script(_INDEX)
+        self._ranks_script = self._client.register_script(_RANKS)
         try:
             self._call("connect", self._client.ping)
         except BaseException:
@@ -232,33 +195,52 @@ class RedisStore(ReplayStore):
         if not records:
             return 0
         sig = signature(records[0])
-        args: list[Any] = []
-        for rec in records:
-            args += [rec.worker_id, rec.seq, self._member(rec.key), encode_record(rec, self.max_record_bytes)]
+        blobs = [encode_record(rec, self.max_record_bytes) for rec in records]
         stored = 0
         for start in range(0, len(records), _SCRIPT_ROWS):
-            chunk = args[4 * start: 4 * (start + _SCRIPT_ROWS)]
-            stored += self._run_put(sig, chunk)[0]
+            chunk = slice(start, start + _SCRIPT_ROWS)
+            stored += self._call("put", lambda: self._put_chunk(sig, records[chunk], blobs[chunk]))
         return stored
 
-    def _run_put(self, sig: str, rows: list[Any]) -> list[int]:
-        limit = max(len(rows) // 4, 1024)
-        head = [self.capacity, limit, sig, self._record_prefix, len(rows) // 4]
+    def _put_chunk(self, sig: str, records: list[StepRecord], blobs: list[bytes]) -> int:
+        """Both round trips of one put; retried whole, so a retry re-reads what the first try stored.
+        One writer per worker id (a restarted worker continues the dead one's seq), so no other put
+        can store this worker's seqs between the two round trips."""
+        workers = sorted({rec.worker_id for rec in records})
+        pipe = self._client.pipeline(transaction=False)
+        pipe.hget(self._keys[4], "signature")
+        pipe.hmget(self._keys[1], [str(w) for w in workers])
+        for rec in records:
+            pipe.exists(self._record_prefix + self._member(rec.key))
+        held, latest, *exists = pipe.execute()
+        if held is not None and held.decode() != sig:
+            raise ValueError(f"store holds {held.decode()} records, batch has {sig}")
+        last = {w: -1 if v is None else int(v) for w, v in zip(workers, latest)}
+        fresh = []
+        for rec, blob, found in zip(records, blobs, exists):
+            if rec.seq <= last[rec.worker_id]:
+                continue  # stored by an earlier try of this put
+            if found:
+                raise ValueError(f"record {self._member(rec.key)} already stored with another seq: "
+                                 "episode ids must be unique")
+            last[rec.worker_id] = rec.seq
+            fresh.append((rec, blob))
+        pipe = self._client.pipeline(transaction=True)
+        args: list[Any] = [self.capacity, max(len(fresh), 1024), sig, self._record_prefix, len(fresh)]
+        for rec, blob in fresh:
+            member = self._member(rec.key)
+            pipe.set(self._record_prefix + member, blob)
+            args += [member, rec.worker_id, rec.seq, len(blob)]
+        self._index_script(keys=self._keys, args=args, client=pipe)
         try:
-            result = self._call("put", lambda: self._put_script(keys=self._keys, args=head + rows))
-            while result[3] > self.capacity:  # capacity lowered since the last writer: evict the rest
-                result = self._call("evict", lambda: self._put_script(keys=self._keys, args=head[:4] + [0]))
-        except ResponseError as err:
-            text = str(err)
-            if text.startswith("VGAIFOSO_SHAPE"):
-                raise ValueError(text.removeprefix("VGAIFOSO_SHAPE ")) from None
-            if text.startswith("VGAIFOSO_EXISTS"):
-                raise ValueError(
-                    f"record {text.removeprefix('VGAIFOSO_EXISTS ')} already stored with another seq: "
-                    "episode ids must be unique"
-                ) from None
+            evicted, size = pipe.execute()[-1]
+        except redis.exceptions.ExecAbortError as err:  # a queued command was refused: nothing was applied
+            if "OOM" in str(err):
+                raise OutOfMemoryError(str(err)) from None
             raise
-        return [int(x) for x in result]
+        while int(size) > self.capacity:  # capacity lowered since the last writer: evict the rest
+            evicted, size = self._index_script(keys=self._keys, args=args[:4] + [0])
+        return len(fresh)
 
     def clear(self) -> None:
         def wipe() -> None:
@@ -289,15 +271,33 @@ class RedisStore(ReplayStore):
     def rejected_count(self) -> int:
         return self._rejected
 
-    def _read(self, mode: str, items: list[str], stack: int) -> list[tuple[str, list[bytes | None]]]:
-        """(member, values newest first) per row, `_SCRIPT_ROWS` rows per script call."""
+    def _read(self, members: list[str], stack: int) -> list[tuple[str, list[bytes | None]]]:
+        """(member, values newest first) per row: one MGET of the rows' records per `_SCRIPT_ROWS` rows."""
         rows = []
-        for start in range(0, len(items), _SCRIPT_ROWS):
-            args = [self._record_prefix, stack, mode, *items[start:start + _SCRIPT_ROWS]]
-            flat = self._call("read", lambda: self._read_script(keys=self._keys[:1], args=args))
-            for i in range(0, len(flat), stack + 1):
-                rows.append((flat[i].decode("utf-8", "replace"), flat[i + 1:i + 1 + stack]))
+        for start in range(0, len(members), _SCRIPT_ROWS):
+            names, widths = [], []
+            for member in members[start:start + _SCRIPT_ROWS]:
+                episode_id, _, t_text = member.rpartition(":")
+                width = min(stack, int(t_text) + 1) if t_text.isdigit() else 0
+                names += [f"{self._record_prefix}{episode_id}:{int(t_text) - j}" for j in range(width)]
+                widths.append(width)
+            values = self._call("read", lambda: self._client.mget(names)) if names else []
+            at = 0
+            for member, width in zip(members[start:start + _SCRIPT_ROWS], widths):
+                rows.append((member, values[at:at + width]))
+                at += width
         return rows
+
+    def _draw_members(self, uniforms: np.ndarray) -> list[str]:
+        """Members at the ranks the uniforms pick, in one read-only script call per `_SCRIPT_ROWS`."""
+        members: list[str] = []
+        for start in range(0, len(uniforms), _SCRIPT_ROWS):
+            args = [repr(float(u)) for u in uniforms[start:start + _SCRIPT_ROWS]]
+            found = self._call("sample", lambda: self._ranks_script(keys=self._keys[:1], args=args))
+            if not found:
+                return []
+            members += [m.decode("utf-8", "replace") for m in found]
+        return members
 
     def _chains(self, rows: list[tuple[str, list[bytes | None]]]) -> list[list[StepRecord] | None]:
         """Per row, the held records newest first (None: the newest one is absent or corrupt)."""
@@ -355,7 +355,7 @@ class RedisStore(ReplayStore):
         check_sample_args(n, stack)
         chains: list[list[StepRecord]] = []
         for _ in range(_SAMPLE_ROUNDS):
-            rows = self._read("u", [repr(float(u)) for u in rng.random(n - len(chains))], stack)
+            rows = self._read(self._draw_members(rng.random(n - len(chains))), stack)
             if not rows:
                 if not chains:
                     raise ValueError("cannot sample from an empty replay store")
@@ -368,7 +368,7 @@ class RedisStore(ReplayStore):
 
     def get_stacks(self, keys: Sequence[Key], stack: int) -> StackBatch:
         check_sample_args(1, stack)
-        rows = self._read("k", [self._member(key) for key in keys], stack)
+        rows = self._read([self._member(key) for key in keys], stack)
         return self._batch([chain for chain in self._chains(rows) if chain is not None], stack)
 
     def get_records(self, keys: Sequence[Key]) -> list[StepRecord | None]:

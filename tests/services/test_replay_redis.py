@@ -41,7 +41,7 @@ def test_corrupt_records_are_rejected_counted_and_skipped(store, redis_server):
     assert store.rejected_count == 0
     got = store.get_records([("0-0", t) for t in range(10)])
     assert [t for t, g in enumerate(got) if g is None] == [5, 7, 8, 9]
-    assert store.rejected_count == 3  # MGET reads a hash as absent; the Lua reads below see it as corrupt
+    assert store.rejected_count == 3  # MGET reads a hash as absent, not as corrupt
 
     before = store.rejected_count
     batch = store.get_stacks([("0-0", 5), ("0-0", 6), ("0-0", 4)], 3)
