@@ -149,7 +149,12 @@ _CUMULATIVE_COUNTERS: dict[str, tuple[str, dict[str, str]]] = {
     "replay_rejected_records": (REPLAY_RECORDS_REJECTED_TOTAL, {}),
 }
 """Keys whose values are running totals: the counter advances by the difference to the last value."""
-_PER_ITERATION_COUNTERS = {"frames_rendered": FRAMES_RENDERED_TOTAL}
+_PER_ITERATION_COUNTERS: dict[str, tuple[str, dict[str, str]]] = {
+    "frames_rendered": (FRAMES_RENDERED_TOTAL, {}),
+    "observer_update_skipped": (LEARNER_UPDATES_SKIPPED_TOTAL, {"learner": "observer"}),
+    "discriminator_update_skipped": (LEARNER_UPDATES_SKIPPED_TOTAL, {"learner": "discriminator"}),
+    "ppo_update_skipped": (LEARNER_UPDATES_SKIPPED_TOTAL, {"learner": "policy"}),
+}
 """Keys whose values count this iteration only: the counter advances by the value."""
 _GAUGES: dict[str, tuple[str, dict[str, str]]] = {
     "observer_loss": (LOSS, {"loss": "observer_mse"}),
@@ -251,10 +256,10 @@ class MetricsExporter:
                 self._child(name, **labels).inc(delta)
                 if key == "env_steps" and last is not None and value >= last:
                     steps_delta = delta
-        for key, name in _PER_ITERATION_COUNTERS.items():
+        for key, (name, labels) in _PER_ITERATION_COUNTERS.items():
             value = values.get(key)
             if value is not None and math.isfinite(value) and value >= 0:
-                self._child(name).inc(value)
+                self._child(name, **labels).inc(value)
         for key, (name, labels) in _GAUGES.items():
             if key in values:
                 self._child(name, **labels).set(values[key])  # NaN shows as NaN: a diverging loss is news

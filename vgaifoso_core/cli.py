@@ -17,6 +17,7 @@ from . import config as config_mod
 from .checkpoint import CheckpointError
 from .config import ConfigError, EnvConfig, TrainConfig
 from .demos import DemoError, StatesPurpose, load_demo_video, load_expert_states, save_demos, states_path_for
+from .divergence import TrainingDiverged
 from .paths import REPO_ROOT, cache_dir, safe_name
 
 EXPERT_CONFIGS = REPO_ROOT / "configs" / "experts"
@@ -179,6 +180,21 @@ def cmd_eval(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_report(args: argparse.Namespace) -> int:
+    """Figures and results.md from run folders (or folders holding run folders, e.g. a sweep's root)."""
+    from .report import make_report
+
+    report = make_report(args.run_dirs, Path(args.out), target=args.target)
+    for note in report.notes:
+        _log(f"note: {note}")
+    drawn = [name for name, why in report.figures.items() if why is None]
+    _log(f"report of {sum(len(r.series.runs) for r in report.rows)} runs in {report.out_dir}: {report.results.name}, "
+         f"{', '.join(drawn) or 'no figures'}")
+    print(json.dumps({"results": str(report.results), "figures": {k: str(report.out_dir / k) for k in drawn},
+                      "not_drawn": {k: v for k, v in report.figures.items() if v is not None}}))
+    return 0
+
+
 # -- parser --------------------------------------------------------------------------------------
 
 
@@ -232,6 +248,12 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--seed", type=int, default=777)
     ev.add_argument("--json", action="store_true")
     ev.set_defaults(func=cmd_eval)
+
+    rp = sub.add_parser("report", help="learning curves, demo-count bars, observer error and a results table from run folders")
+    rp.add_argument("run_dirs", nargs="+", metavar="RUN_DIR", help="run folders, or folders holding run folders (a sweep's root)")
+    rp.add_argument("--out", required=True, help="folder for learning_curves.png, demo_count.png, observer_l2.png, results.md")
+    rp.add_argument("--target", type=float, default=0.95, help="normalized return counted as reaching the expert")
+    rp.set_defaults(func=cmd_report)
     return p
 
 
@@ -249,6 +271,9 @@ def main(argv: list[str] | None = None, build=build_parser) -> int:
     except (ConfigError, DemoError, CheckpointError, FileNotFoundError, ValueError) as exc:
         print(f"vgaifoso: error: {exc}", file=sys.stderr)
         return 2
+    except TrainingDiverged as exc:
+        print(f"vgaifoso: error: {exc}", file=sys.stderr)
+        return 3
     except KeyboardInterrupt:
         print("vgaifoso: interrupted", file=sys.stderr)
         return 130

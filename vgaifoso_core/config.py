@@ -253,6 +253,9 @@ class TrainConfig:
     checkpoint_every: int = 5
     # Stop once an evaluation reaches this normalized return (0 disables). Uses evaluation only.
     stop_at_normalized_return: float = 0.0
+    # Stop the run (with a checkpoint of the last good state) after this many iterations in a row
+    # in which a learner had to undo its update for a NaN/inf loss or gradient.
+    max_consecutive_skipped_updates: int = 5
     # "auto" (CUDA when present), "cpu" or "cuda".
     device: str = "auto"
     # Torch threads per process: 1, since parallelism across processes beats it on small CPUs.
@@ -299,6 +302,7 @@ def validate(cfg: TrainConfig) -> None:
         (cfg.eval_every > 0, "eval_every", "must be positive"),
         (cfg.eval_episodes > 0, "eval_episodes", "must be positive"),
         (cfg.checkpoint_every > 0, "checkpoint_every", "must be positive"),
+        (cfg.max_consecutive_skipped_updates > 0, "max_consecutive_skipped_updates", "must be positive"),
         (cfg.device in ("auto", "cpu", "cuda"), "device", "must be auto, cpu or cuda"),
         (cfg.torch_threads > 0, "torch_threads", "must be positive"),
         (cfg.expert_algo in ("ppo", "sac"), "expert_algo", "must be ppo or sac"),

@@ -12,6 +12,7 @@ import numpy as np
 import torch
 
 from .config import DiscriminatorConfig
+from .divergence import check_finite, gradient_norm, undo_on_divergence
 from .losses import discriminator_loss, gradient_penalty, imitation_reward
 from .networks import CNNRegressor, TransitionDiscriminator, forward_in_chunks, frames_to_tensor
 from .normalization import RunningMeanStd
@@ -54,7 +55,12 @@ class Discriminator:
 
     def update(self, imitator: np.ndarray, expert: np.ndarray, rng: np.random.Generator,
                generator: torch.Generator | None = None) -> dict[str, float]:
-        """`epochs` passes over the imitator inputs, each minibatch against as many random expert inputs."""
+        """`epochs` passes over the imitator inputs, each minibatch against as many random expert inputs;
+        undone whole if a loss or gradient is not finite."""
+        return undo_on_divergence(self, lambda: self._update(imitator, expert, rng, generator))
+
+    def _update(self, imitator: np.ndarray, expert: np.ndarray, rng: np.random.Generator,
+                generator: torch.Generator | None) -> dict[str, float]:
         cfg = self.cfg
         if self.input_rms is not None:
             self.input_rms.update(imitator)
@@ -74,10 +80,10 @@ class Discriminator:
                     loss = loss + cfg.gradient_penalty * gp
                     metrics["gradient_penalty"] = gp.item()
                 metrics["loss"] = loss.item()
-                if not torch.isfinite(loss):
-                    raise FloatingPointError("discriminator loss is not finite")
+                check_finite("discriminator loss", loss)
                 self.optimizer.zero_grad(set_to_none=True)
                 loss.backward()
+                check_finite("discriminator gradient norm", gradient_norm(self.net.parameters()))
                 self.optimizer.step()
                 for k, v in metrics.items():
                     sums[k] = sums.get(k, 0.0) + v

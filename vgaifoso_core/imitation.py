@@ -18,6 +18,7 @@ import torch
 
 from .config import TrainConfig
 from .demos import DemoVideo, ExpertStates
+from .divergence import undo_on_divergence
 from .discriminator import Discriminator
 from .frames import stack_indices, stacks_to_channels
 from .observer import StateObserver, mean_l2_error
@@ -118,16 +119,21 @@ class ObserverRole:
 
     def train(self, new_states: np.ndarray, seed: int) -> dict[str, float]:
         """Fold the new states into the target statistics, then N_s epochs of minibatches from the FIFO.
-        The sampling generator is made from `seed`, a number that crosses process lines as it is."""
+        The sampling generator is made from `seed`, a number that crosses process lines as it is.
+        Undone whole (weights, optimizer, target statistics) if a loss or gradient is not finite."""
         rng = np.random.default_rng(seed)
-        self.observer.observe_states(new_states)
         ocfg = self.cfg.observer
-        losses = []
-        for _ in range(ocfg.epochs * ocfg.minibatches_per_epoch):
-            idx = self.replay.sample_indices(ocfg.batch_size, rng)
-            frames = stacks_to_channels(self.replay.stacks(idx, self.stack))
-            losses.append(self.observer.train_step(frames, self.replay.states(idx), self.generator))
-        return {"observer_loss": float(np.mean(losses))}
+
+        def update() -> dict[str, float]:
+            self.observer.observe_states(new_states)
+            losses = []
+            for _ in range(ocfg.epochs * ocfg.minibatches_per_epoch):
+                idx = self.replay.sample_indices(ocfg.batch_size, rng)
+                frames = stacks_to_channels(self.replay.stacks(idx, self.stack))
+                losses.append(self.observer.train_step(frames, self.replay.states(idx), self.generator))
+            return {"loss": float(np.mean(losses))}
+
+        return {f"observer_{k}": v for k, v in undo_on_divergence(self.observer, update).items()}
 
     def predict_replay(self, indices: np.ndarray) -> np.ndarray:
         """s_hat for the imitator's frames at replay indices (any shape); each frame predicted once."""

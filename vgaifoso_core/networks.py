@@ -44,7 +44,9 @@ class ActorCritic(nn.Module):
 
     def distribution(self, obs: torch.Tensor) -> torch.distributions.Normal:
         mean = self.actor_mean(obs)
-        return torch.distributions.Normal(mean, self.actor_log_std.expand_as(mean).exp())
+        # No argument validation: a diverged update must show as a non-finite loss (which the learner
+        # undoes, vgaifoso_core.divergence), not as a ValueError from inside the distribution.
+        return torch.distributions.Normal(mean, self.actor_log_std.expand_as(mean).exp(), validate_args=False)
 
     def evaluate(self, obs: torch.Tensor, actions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """(log-prob of actions, entropy, value), each [B]."""

@@ -14,6 +14,7 @@ import torch
 import torch.nn.functional as F
 
 from .config import ObserverConfig
+from .divergence import check_finite, gradient_norm
 from .losses import observer_loss
 from .networks import CNNRegressor, forward_in_chunks, frames_to_tensor
 from .normalization import RunningMeanStd
@@ -56,10 +57,10 @@ class StateObserver:
         x = random_shift(frames_to_tensor(frames, self.device), self.cfg.augment_shift, generator)
         target = torch.as_tensor(self.target_rms.normalize(states), dtype=torch.float32, device=self.device)
         loss = observer_loss(self.net(x), target)
+        check_finite("state observer loss", loss)
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
-        if not torch.isfinite(loss):
-            raise FloatingPointError("state observer loss is not finite")
+        check_finite("state observer gradient norm", gradient_norm(self.net.parameters()))
         self.optimizer.step()
         self.updates += 1
         return loss.item()

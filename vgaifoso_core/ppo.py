@@ -14,6 +14,7 @@ import torch
 
 from .config import PPOConfig
 from .losses import ppo_policy_loss, ppo_value_loss
+from .divergence import check_finite, undo_on_divergence
 from .networks import ActorCritic
 from .normalization import ReturnScaler, RunningMeanStd
 from .returns import gae
@@ -111,7 +112,11 @@ class PPOLearner:
         return self.policy.device
 
     def update(self, batch: PPOBatch, rewards: np.ndarray, progress: float, generator: torch.Generator | None = None) -> dict[str, float]:
-        """One PPO iteration on `batch` with imitation `rewards` [T, N]; progress in [0, 1] anneals the lr."""
+        """One PPO iteration on `batch` with imitation `rewards` [T, N]; progress in [0, 1] anneals the lr.
+        Undone whole (weights, optimizer, normalizers, version) if a loss or gradient is not finite."""
+        return undo_on_divergence(self, lambda: self._update(batch, rewards, progress, generator))
+
+    def _update(self, batch: PPOBatch, rewards: np.ndarray, progress: float, generator: torch.Generator | None) -> dict[str, float]:
         cfg = self.cfg
         t_len, n_envs = rewards.shape
         if cfg.anneal_lr:
@@ -147,11 +152,11 @@ class PPOLearner:
                 v_loss = ppo_value_loss(values, old_values[idx], targets_all[idx], cfg.clip_coef if cfg.clip_value else None)
                 ent = entropy.mean()
                 loss = pg_loss - cfg.entropy_coef * ent + cfg.value_coef * v_loss
+                check_finite("PPO loss", loss)
                 self.optimizer.zero_grad(set_to_none=True)
                 loss.backward()
                 grad_norm = torch.nn.utils.clip_grad_norm_(self.policy.net.parameters(), cfg.max_grad_norm)
-                if not torch.isfinite(loss) or not torch.isfinite(grad_norm):
-                    raise FloatingPointError(f"PPO loss or gradient is not finite (loss={loss.item()})")
+                check_finite("PPO gradient norm", grad_norm)
                 self.optimizer.step()
                 step_metrics = {
                     "policy_loss": pg_loss.item(), "value_loss": v_loss.item(), "entropy": ent.item(),

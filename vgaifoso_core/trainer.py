@@ -24,6 +24,7 @@ from .config import TrainConfig
 from .demos import DemoVideo, ExpertStates
 from .envs import PairedEnv
 from .evaluation import random_return, run_episodes
+from .divergence import SKIPPED, TrainingDiverged
 from .imitation import OBSERVER_ALGOS, ObserverRole, make_reward_model
 from .ppo import Policy, PPOLearner
 from .replay import PairedReplay
@@ -147,6 +148,11 @@ def rollout_metrics(finished_episodes: list[tuple[float, int]], frames_rendered:
     return out
 
 
+SKIPPED_KEYS = {learner: f"{prefix}_{SKIPPED}" for learner, prefix in
+                (("observer", "observer"), ("discriminator", "discriminator"), ("policy", "ppo"))}
+"""Per learner, the metrics key that says its update of the iteration was undone."""
+
+
 def learner_throughput(cfg: TrainConfig, metrics: dict[str, float]) -> dict[str, float]:
     """Samples per second each learner consumed this iteration, from its phase time: the observer's
     (stack, state) pairs, the discriminator's imitator plus expert inputs, PPO's samples over all epochs."""
@@ -189,6 +195,7 @@ class ImitationTrainer:
         self.start_time = time.time()
         self.elapsed_before = 0.0
         self._checkpoint_seconds: float | None = None
+        self.consecutive_skipped = 0
 
     @property
     def acting(self) -> Policy:
@@ -237,6 +244,7 @@ class ImitationTrainer:
                     for listener in self.listeners:
                         listener(metrics)
                     self._progress(metrics)
+                    self._check_divergence(metrics)
                     if self.iteration % cfg.checkpoint_every == 0:
                         self.save()
                     norm = metrics.get("normalized_return")
@@ -258,6 +266,26 @@ class ImitationTrainer:
         }
         (self.out_dir / SUMMARY_FILE).write_text(json.dumps(summary, indent=2) + "\n")
         return summary
+
+    def _check_divergence(self, metrics: dict[str, float]) -> None:
+        """Count iterations in a row with an undone update; past the limit, checkpoint and stop. The
+        undone updates left the state as it was, so the checkpoint holds the last good state."""
+        skipped = [learner for learner, key in SKIPPED_KEYS.items() if metrics.get(key)]
+        if not skipped:
+            self.consecutive_skipped = 0
+            return
+        self.consecutive_skipped += 1
+        reasons = "; ".join(str(metrics.get(SKIPPED_KEYS[learner].replace(SKIPPED, "skip_reason"), "?"))
+                            for learner in skipped)
+        self.log(f"iteration {self.iteration}: undid the {', '.join(skipped)} update ({reasons}); "
+                 f"{self.consecutive_skipped} in a row of at most {self.cfg.max_consecutive_skipped_updates}")
+        if self.consecutive_skipped >= self.cfg.max_consecutive_skipped_updates:
+            self.save()
+            raise TrainingDiverged(
+                f"training diverged: {self.consecutive_skipped} iterations in a row had to undo a learner update "
+                f"for a non-finite loss or gradient (last: {reasons}). The checkpoint in {self.out_dir} holds "
+                "the last good state; lower the learning rates or enable discriminator.gradient_penalty, "
+                "then --resume it")
 
     def _progress(self, m: dict[str, float]) -> None:
         cfg = self.cfg

@@ -116,7 +116,8 @@ def test_engine_keys_reach_their_metrics(exporter):
             "time_reward_model_update_s": 0.5, "time_checkpoint_s": 0.05}
     exporter.record_iteration(base)
     exporter.record_iteration(base | {"env_steps": 1024, "iteration": 2, "policy_version": 2, "actor_restarts": 2,
-                                      "replay_records_lost": 256, "replay_rejected_records": 3})
+                                      "replay_records_lost": 256, "replay_rejected_records": 3,
+                                      "ppo_update_skipped": 1.0, "skip_reason": "PPO loss is not finite (nan)"})
     s = scrape(exporter.start_http())
     assert s[key(m.POLICY_VERSION)] == 2
     assert (s[key(m.WORKER_VERSION_LAG, worker="0")], s[key(m.WORKER_VERSION_LAG, worker="1")]) == (1, 2)
@@ -124,6 +125,8 @@ def test_engine_keys_reach_their_metrics(exporter):
     assert s[key(m.ACTOR_RESTARTS_TOTAL, actor_kind="rollout_worker")] == 2
     assert s[key(m.REPLAY_RECORDS_LOST_TOTAL)] == 256
     assert s[key(m.REPLAY_RECORDS_REJECTED_TOTAL)] == 3
+    assert s[key(m.LEARNER_UPDATES_SKIPPED_TOTAL, learner="policy")] == 1
+    assert s[key(m.LEARNER_UPDATES_SKIPPED_TOTAL, learner="observer")] == 0
     assert s[key(m.LEARNER_THROUGHPUT, learner="observer")] == 900
     assert s[key(m.LEARNER_THROUGHPUT, learner="policy")] == 8000
     # no separate discriminator time (an algorithm without observer): the reward model's update counts
