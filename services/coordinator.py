@@ -97,6 +97,7 @@ class RayEngine:
                                                                           seeds.worker(i))
                         for i in range(runtime.workers)]
         self.state_dim, self.action_dim = ray.get(self.workers[0].spaces.remote())
+        self.worker_pids = ray.get([w.pid.remote() for w in self.workers])
         gpus = gpus_per_learner(resources.get("GPU", 0), 3 if cfg.algo in OBSERVER_ALGOS else 2)
         self.policy_learner = PolicyLearnerActor.options(num_gpus=gpus).remote(
             self.cfg, self.state_dim, self.action_dim, self.cfg.env.num_envs, seeds.policy)
@@ -132,15 +133,41 @@ class RayEngine:
             try:
                 out[i] = ray.get(ref)
             except (ray.exceptions.RayActorError, ray.exceptions.ActorUnavailableError) as exc:
-                # Ray restarts the worker; its partial batch never reached the store (records are put at
-                # the end of a collection), so nothing half-written is left behind. Ask the new one.
-                self.actor_restarts += 1
-                # its whole share of this iteration is redone; none of it had reached the store
-                self.records_lost += steps * self.runtime.envs_per_worker
-                self.log(f"rollout worker {i} died ({type(exc).__name__}); retrying on its restarted actor")
-                time.sleep(0.5)
+                # Ray restarts the worker; records are put at the end of a collection, so its partial
+                # batch never reached the store and nothing half-written is left. Ask the new one.
+                self.log(f"rollout worker {i} failed its collection ({type(exc).__name__}); waiting for it")
+                self._await_restart(i)
                 pending[i] = self.workers[i].collect.remote(steps, weights_ref)
+        for i, part in out.items():
+            if part.pid != self.worker_pids[i]:  # died and came back between two collections: nothing lost
+                self.worker_pids[i] = part.pid
+                self.actor_restarts += 1
+                self.log(f"rollout worker {i} was restarted (pid {part.pid}) since the last iteration")
         return [out[i] for i in range(len(self.workers))]
+
+    def _await_restart(self, i: int, timeout_s: float = 300.0) -> None:
+        """Wait until worker i answers again; a new process is one restart, and the share of the
+        iteration its predecessor was collecting is counted lost (an upper bound: it may have died
+        just before the call). Calls made while Ray is still restarting it fail too; they are not
+        restarts of their own."""
+        deadline = time.monotonic() + timeout_s
+        delay = 0.1
+        while True:
+            try:
+                pid = ray.get(self.workers[i].pid.remote(), timeout=max(deadline - time.monotonic(), 0.1))
+                break
+            except (ray.exceptions.RayActorError, ray.exceptions.ActorUnavailableError,
+                    ray.exceptions.GetTimeoutError) as exc:
+                if time.monotonic() > deadline:
+                    raise RuntimeError(f"rollout worker {i} did not come back within {timeout_s:.0f} s "
+                                       f"({type(exc).__name__}); see the Ray logs of its node") from None
+                time.sleep(delay)
+                delay = min(2 * delay, 2.0)
+        if pid != self.worker_pids[i]:
+            self.worker_pids[i] = pid
+            self.actor_restarts += 1
+            self.records_lost += self.cfg.ppo.rollout_steps * self.runtime.envs_per_worker
+            self.log(f"rollout worker {i} restarted (pid {pid}); its share of this iteration is collected again")
 
     def iterate(self, iteration: int) -> dict[str, float]:
         cfg = self.cfg

@@ -10,6 +10,7 @@ for monitoring).
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -47,6 +48,7 @@ class WorkerBatch:
     render_seconds: float = 0.0
     records_written: int = 0
     last_seq: int = -1
+    pid: int = field(default_factory=os.getpid)  # the process that collected it: a new one means a restart
 
 
 class RolloutWorker:

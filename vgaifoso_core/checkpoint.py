@@ -45,9 +45,12 @@ class CheckpointError(ValueError):
 
 
 def save_checkpoint(path: str | Path, tree: dict) -> Path:
-    """Write to a temp file in the same folder, fsync, then rename: a crash leaves the old file intact."""
+    """Write to a temp file in the same folder, fsync, then rename: a crash leaves the old file intact.
+    Temp files that a writer killed mid-write left behind are removed first (one writer per path)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
+    for stale in path.parent.glob(f".{path.name}.*.tmp"):
+        stale.unlink(missing_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
         with os.fdopen(fd, "wb") as f:
