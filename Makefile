@@ -9,7 +9,8 @@ BIN := $(VENV)/bin
 TORCH_PIN := torch==2.13.0
 # Debian packages the headless renderer needs (EGL through Mesa's software rasterizer).
 # redis-server: the replay store tests start their own private server (never as a system service).
-APT_PACKAGES := libegl1 libgl1 libegl-mesa0 libgl1-mesa-dri libglx-mesa0 redis-server
+# prometheus (with promtool): the deployment tests run a real Prometheus against a real run.
+APT_PACKAGES := libegl1 libgl1 libegl-mesa0 libgl1-mesa-dri libglx-mesa0 redis-server prometheus
 STAMP := $(VENV)/.installed-$(shell cat pyproject.toml | sha1sum | cut -c1-12)
 PYTEST_ARGS ?=
 
@@ -35,7 +36,7 @@ system-packages:
 	  if command -v apt-get >/dev/null; then \
 	    echo "installing Debian packages:$$missing"; \
 	    SUDO=$$( [ "$$(id -u)" = 0 ] || echo sudo ); \
-	    $$SUDO apt-get update -qq && DEBIAN_FRONTEND=noninteractive $$SUDO apt-get install -y -qq $$missing; \
+	    $$SUDO apt-get update -qq && DEBIAN_FRONTEND=noninteractive $$SUDO apt-get install -y -qq --no-install-recommends $$missing; \
 	  else echo "warning: cannot install$$missing (no apt-get); the renderer needs EGL/Mesa"; fi; \
 	fi
 

@@ -1,0 +1,85 @@
+# syntax=docker/dockerfile:1
+# The VGAIfO-SO image: the project with its `vgaifoso` CLI, Ray, the GL libraries of the headless
+# renderer, run as a non-root user. docker-compose.yml runs every one of its own services from it
+# (ray-head, ray-worker, trainer); deploy/ray/cluster.yaml and deploy/k8s/ use it as well.
+#
+# CPU image (the default):
+#   docker build -f deploy/Dockerfile -t vgaifoso:0.1.0 .
+# GPU image, same file: a CUDA base and PyPI's torch wheel, which on Linux is a CUDA build:
+#   docker build -f deploy/Dockerfile -t vgaifoso:0.1.0-gpu \
+#     --build-arg BASE_IMAGE=nvidia/cuda:12.8.1-runtime-ubuntu24.04 \
+#     --build-arg TORCH_INDEX_URL=https://pypi.org/simple .
+# The CUDA base has no Python 3.11; uv installs a standalone one then (below), the slim base has its own.
+
+ARG BASE_IMAGE=python:3.11-slim-bookworm
+ARG UV_VERSION=0.8.14
+
+FROM ghcr.io/astral-sh/uv:${UV_VERSION} AS uv
+
+FROM ${BASE_IMAGE}
+
+ARG PYTHON_VERSION=3.11
+# Pinned like the Makefile's TORCH_PIN. The CPU index serves the CPU-only build (2.13.0+cpu); an
+# unpinned torch from PyPI is a CUDA build of several GB, useless in a CPU image.
+ARG TORCH_VERSION=2.13.0
+ARG TORCH_INDEX_URL=https://download.pytorch.org/whl/cpu
+# The version pyproject.toml pins: every node of a cluster and the submitting client must run the same Ray.
+ARG RAY_VERSION=2.61.0
+# Not 1000: Ubuntu 24.04 bases already have a user (ubuntu) with that uid.
+ARG USER_UID=10001
+
+# EGL through Mesa (llvmpipe on CPU): the renderer's only system dependency (DESIGN.md section 3).
+# These are the Makefile's APT_PACKAGES for rendering; both Debian and Ubuntu bases carry them.
+# wget: KubeRay's default liveness and readiness probes run it inside the Ray containers.
+RUN apt-get update \
+    && DEBIAN_FRONTEND=noninteractive apt-get install -y --no-install-recommends \
+       libegl1 libgl1 libegl-mesa0 libgl1-mesa-dri libglx-mesa0 ca-certificates wget \
+    && rm -rf /var/lib/apt/lists/*
+
+COPY --from=uv /uv /usr/local/bin/uv
+ENV UV_PYTHON_INSTALL_DIR=/opt/python \
+    UV_COMPILE_BYTECODE=1 \
+    UV_LINK_MODE=copy \
+    UV_NO_CACHE=1 \
+    VIRTUAL_ENV=/opt/venv \
+    PATH=/opt/venv/bin:$PATH
+# The slim base's own python3.11 is found; on a base without one, uv downloads a standalone build.
+RUN uv venv --python ${PYTHON_VERSION} /opt/venv
+
+# torch first, from its index, so that the project's torch range is already met when the project installs.
+RUN uv pip install --index-url ${TORCH_INDEX_URL} "torch==${TORCH_VERSION}"
+
+# The dependencies in a layer of their own (kept while only the code changes): an editable install
+# of stub packages, which the real code below then fills. Editable because the shipped experts and
+# configs are found relative to the checkout (vgaifoso_core/paths.py REPO_ROOT = /app).
+WORKDIR /app
+COPY pyproject.toml README.md ./
+RUN mkdir -p vgaifoso_core services \
+    && touch vgaifoso_core/__init__.py services/__init__.py \
+    && uv pip install "ray[default]==${RAY_VERSION}" -e . \
+    && python -c "import ray, torch; assert ray.__version__ == '${RAY_VERSION}', ray.__version__; print('ray', ray.__version__, 'torch', torch.__version__)"
+
+COPY vgaifoso_core ./vgaifoso_core
+COPY services ./services
+COPY configs ./configs
+COPY experts ./experts
+
+# The profile.d line: the Ray cluster launcher runs its commands in a login shell, whose /etc/profile
+# resets PATH and would lose the venv.
+RUN useradd --create-home --uid ${USER_UID} --user-group --shell /bin/bash vgaifoso \
+    && mkdir -p /app/runs /home/vgaifoso/.cache/vgaifoso \
+    && chown -R vgaifoso:vgaifoso /app/runs /home/vgaifoso \
+    && echo 'export PATH=/opt/venv/bin:$PATH' > /etc/profile.d/vgaifoso-venv.sh
+
+# MUJOCO_GL must be set before mujoco is imported, in every Ray worker too (they inherit it from
+# `ray start`). "graphics" lets the NVIDIA container runtime mount its EGL driver into a GPU container;
+# without it, or on CPU, EGL falls back to Mesa.
+ENV MUJOCO_GL=egl \
+    PYOPENGL_PLATFORM=egl \
+    PYTHONUNBUFFERED=1 \
+    RAY_USAGE_STATS_ENABLED=0 \
+    VGAIFOSO_CACHE=/home/vgaifoso/.cache/vgaifoso \
+    NVIDIA_DRIVER_CAPABILITIES=compute,utility,graphics
+
+USER vgaifoso
+CMD ["vgaifoso", "--help"]

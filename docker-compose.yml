@@ -1,0 +1,227 @@
+# VGAIfO-SO on one workstation: Redis (the replay store), a Ray head and scalable Ray workers, one
+# training job submitted with `ray job submit`, Prometheus and Grafana.
+#
+#   cp .env.example .env        # then set REDIS_PASSWORD, RAY_AUTH_TOKEN and GRAFANA_ADMIN_PASSWORD
+#   docker compose up --build   # or: docker compose up --scale ray-worker=3
+#
+# Grafana http://127.0.0.1:3000, Prometheus http://127.0.0.1:9090, Ray dashboard http://127.0.0.1:8265.
+# Every published port is bound to 127.0.0.1: nothing here has TLS, and the Ray job API runs any
+# command it is sent. Redis and the metrics exporters are not published at all. docs/deployment.md
+# has the rest (what each variable does, and going from here to a real cluster).
+name: vgaifoso
+
+x-vgaifoso: &vgaifoso
+  image: ${VGAIFOSO_IMAGE:-vgaifoso:0.1.0}
+  build:
+    context: .
+    dockerfile: deploy/Dockerfile
+    args:
+      BASE_IMAGE: ${VGAIFOSO_BASE_IMAGE:-python:3.11-slim-bookworm}
+      TORCH_INDEX_URL: ${VGAIFOSO_TORCH_INDEX_URL:-https://download.pytorch.org/whl/cpu}
+  # Ray starts many processes under `ray start --block`; an init reaps them and forwards signals.
+  init: true
+
+x-ray-node: &ray-node
+  <<: *vgaifoso
+  # Ray's object store lives in /dev/shm; Docker's default of 64 MB would push it to disk.
+  shm_size: ${RAY_SHM_SIZE:-2gb}
+  environment:
+    # Ray 2.61 runs with token authentication: every node, and every client (the trainer), must
+    # hold the same token, or the workers cannot join and the job API refuses the submission.
+    RAY_AUTH_TOKEN: ${RAY_AUTH_TOKEN:?set RAY_AUTH_TOKEN in .env (see .env.example)}
+    # ...except on the metrics endpoint (8080), which Prometheus scrapes without a token: it is
+    # reachable on the compose network only, never published.
+    RAY_AUTH_SKIP_METRICS: "1"
+  restart: unless-stopped
+
+services:
+  redis:
+    image: redis:7.2.7-alpine
+    # The password comes from the environment (REDIS_PASSWORD below, from .env), expanded by the
+    # container's shell when Redis starts; redis-cli in the healthcheck reads it from REDISCLI_AUTH.
+    # noeviction: a full store refuses writes loudly instead of dropping records the learners need.
+    command:
+      - sh
+      - -c
+      - >-
+        exec redis-server --requirepass "$$REDIS_PASSWORD"
+        --appendonly yes --appendfsync everysec --save ''
+        --maxmemory "$$REDIS_MAXMEMORY" --maxmemory-policy noeviction
+    environment:
+      REDIS_PASSWORD: ${REDIS_PASSWORD:?set REDIS_PASSWORD in .env (see .env.example)}
+      REDISCLI_AUTH: ${REDIS_PASSWORD:?set REDIS_PASSWORD in .env (see .env.example)}
+      REDIS_MAXMEMORY: ${REDIS_MAXMEMORY:-2gb}
+    # Above maxmemory: AOF rewrites fork, and the child's copy-on-write pages count here too.
+    mem_limit: ${REDIS_MEM_LIMIT:-3g}
+    volumes:
+      - redis-data:/data
+    healthcheck:
+      test: ["CMD-SHELL", "redis-cli ping | grep -q PONG"]
+      interval: 5s
+      timeout: 3s
+      retries: 10
+      start_period: 5s
+    restart: unless-stopped
+
+  redis-exporter:
+    image: oliver006/redis_exporter:v1.62.0-alpine
+    environment:
+      REDIS_ADDR: redis://redis:6379
+      REDIS_PASSWORD: ${REDIS_PASSWORD:?set REDIS_PASSWORD in .env (see .env.example)}
+    depends_on:
+      redis:
+        condition: service_healthy
+    healthcheck:
+      test: ["CMD", "wget", "-q", "-O", "/dev/null", "http://127.0.0.1:9121/health"]
+      interval: 10s
+      timeout: 5s
+      retries: 5
+    restart: unless-stopped
+
+  ray-head:
+    <<: *ray-node
+    # GCS on 6380, not Ray's default 6379: that is Redis's port, and one address must not mean both.
+    # No CPUs by default: the head runs the job's driver, the learners (num_cpus=0) and Ray's own
+    # services, and the rollout workers (1 CPU each) go to the ray-worker containers.
+    # The dashboard (and its job API) listens on all of the container's interfaces so that the
+    # trainer container can reach it; on the host it is published on 127.0.0.1 only.
+    command: >-
+      ray start --head --block
+      --port=6380
+      --dashboard-host=0.0.0.0 --dashboard-port=8265
+      --metrics-export-port=8080
+      --num-cpus=${RAY_HEAD_NUM_CPUS:-0}
+      --object-store-memory=${RAY_OBJECT_STORE_BYTES:-1000000000}
+      --disable-usage-stats
+    ports:
+      - "127.0.0.1:${RAY_DASHBOARD_PORT:-8265}:8265"
+    volumes:
+      # run folders (VGAIFOSO_OUT) and the demo cache are written by the job's driver, on the head
+      - runs:/app/runs
+      - cache:/home/vgaifoso/.cache/vgaifoso
+    healthcheck:
+      # the dashboard (which serves the job API) answers and the GCS is healthy; a public endpoint,
+      # unlike /api/version, which token authentication guards
+      test: ["CMD", "python", "-c",
+             "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8265/api/gcs_healthz', timeout=5)"]
+      interval: 10s
+      timeout: 10s
+      retries: 12
+      start_period: 20s
+
+  ray-worker:
+    <<: *ray-node
+    # No container_name and no published port, so that `--scale ray-worker=N` can start N of them;
+    # Prometheus finds them all through Docker's DNS (deploy/prometheus/prometheus.yml).
+    command: >-
+      ray start --block
+      --address=ray-head:6380
+      --metrics-export-port=8080
+      --num-cpus=${RAY_WORKER_NUM_CPUS:-2}
+      --object-store-memory=${RAY_OBJECT_STORE_BYTES:-1000000000}
+      --disable-usage-stats
+    depends_on:
+      ray-head:
+        condition: service_healthy
+    healthcheck:
+      # the node's dashboard agent (default port 52365) reports its raylet healthy: the node has joined
+      test: ["CMD", "python", "-c",
+             "import urllib.request; urllib.request.urlopen('http://127.0.0.1:52365/api/local_raylet_healthz', timeout=5)"]
+      interval: 10s
+      timeout: 10s
+      retries: 12
+      start_period: 20s
+
+  trainer:
+    <<: *vgaifoso
+    # Submits `vgaifoso train` to the head with `ray job submit`, follows its logs, and exits 0 only if
+    # the job SUCCEEDED (services/submit.py). The experiment comes from .env.
+    command: python -m services.submit
+    environment:
+      RAY_ADDRESS: http://ray-head:8265
+      RAY_AUTH_TOKEN: ${RAY_AUTH_TOKEN:?set RAY_AUTH_TOKEN in .env (see .env.example)}
+      VGAIFOSO_CONFIG: ${VGAIFOSO_CONFIG:-configs/main.toml}
+      VGAIFOSO_ALGO: ${VGAIFOSO_ALGO:-vgaifo-so}
+      VGAIFOSO_ENV: ${VGAIFOSO_ENV:-InvertedPendulum-v5}
+      VGAIFOSO_TOTAL_STEPS: ${VGAIFOSO_TOTAL_STEPS:-}
+      VGAIFOSO_SEED: ${VGAIFOSO_SEED:-}
+      VGAIFOSO_WORKERS: ${VGAIFOSO_WORKERS:-2}
+      VGAIFOSO_ENVS_PER_WORKER: ${VGAIFOSO_ENVS_PER_WORKER:-2}
+      VGAIFOSO_REPLAY: redis://:${REDIS_PASSWORD:?set REDIS_PASSWORD in .env (see .env.example)}@redis:6379/0
+      # The exporter runs in the job's driver on the head; 0.0.0.0 there means the compose network
+      # (the port is not published), where Prometheus scrapes ray-head:9400.
+      VGAIFOSO_METRICS_HOST: 0.0.0.0
+      VGAIFOSO_METRICS_PORT: "9400"
+      VGAIFOSO_OUT: ${VGAIFOSO_OUT:-/app/runs/compose}
+      VGAIFOSO_EXTRA_ARGS: ${VGAIFOSO_EXTRA_ARGS:-}
+      VGAIFOSO_SUBMISSION_ID: ${VGAIFOSO_SUBMISSION_ID:-}
+      VGAIFOSO_HEAD_TIMEOUT_S: ${VGAIFOSO_HEAD_TIMEOUT_S:-300}
+    depends_on:
+      ray-head:
+        condition: service_healthy
+      ray-worker:
+        condition: service_healthy
+      redis:
+        condition: service_healthy
+    healthcheck:
+      # healthy while the job it follows serves metrics (after demo recording and Ray start-up)
+      test: ["CMD", "python", "-c",
+             "import urllib.request; urllib.request.urlopen('http://ray-head:9400/metrics', timeout=5)"]
+      interval: 15s
+      timeout: 10s
+      retries: 4
+      start_period: 300s
+    restart: "no"
+
+  prometheus:
+    image: prom/prometheus:v2.53.3
+    command:
+      - --config.file=/etc/prometheus/prometheus.yml
+      - --storage.tsdb.path=/prometheus
+      - --storage.tsdb.retention.time=${PROMETHEUS_RETENTION:-15d}
+      - --web.listen-address=:9090
+    volumes:
+      - ./deploy/prometheus/prometheus.yml:/etc/prometheus/prometheus.yml:ro
+      - prometheus-data:/prometheus
+    ports:
+      - "127.0.0.1:${PROMETHEUS_PORT:-9090}:9090"
+    healthcheck:
+      test: ["CMD", "wget", "-q", "-O", "/dev/null", "http://127.0.0.1:9090/-/healthy"]
+      interval: 10s
+      timeout: 5s
+      retries: 5
+    restart: unless-stopped
+
+  grafana:
+    image: grafana/grafana:11.3.0
+    environment:
+      GF_SECURITY_ADMIN_USER: ${GRAFANA_ADMIN_USER:-admin}
+      GF_SECURITY_ADMIN_PASSWORD: ${GRAFANA_ADMIN_PASSWORD:?set GRAFANA_ADMIN_PASSWORD in .env (see .env.example)}
+      GF_USERS_ALLOW_SIGN_UP: "false"
+      GF_AUTH_ANONYMOUS_ENABLED: "false"
+      GF_ANALYTICS_REPORTING_ENABLED: "false"
+      GF_ANALYTICS_CHECK_FOR_UPDATES: "false"
+      GF_DASHBOARDS_DEFAULT_HOME_DASHBOARD_PATH: /etc/grafana/dashboards/vgaifoso/training.json
+    volumes:
+      - ./deploy/grafana/provisioning:/etc/grafana/provisioning:ro
+      - ./deploy/grafana/dashboards:/etc/grafana/dashboards/vgaifoso:ro
+      - grafana-data:/var/lib/grafana
+    ports:
+      - "127.0.0.1:${GRAFANA_PORT:-3000}:3000"
+    depends_on:
+      prometheus:
+        condition: service_healthy
+    healthcheck:
+      test: ["CMD", "wget", "-q", "-O", "/dev/null", "http://127.0.0.1:3000/api/health"]
+      interval: 10s
+      timeout: 5s
+      retries: 5
+      start_period: 20s
+    restart: unless-stopped
+
+volumes:
+  redis-data:
+  prometheus-data:
+  grafana-data:
+  runs:
+  cache:
