@@ -12,6 +12,7 @@ cluster has GPUs (`coordinator.gpus_per_learner`).
 
 from __future__ import annotations
 
+import json
 import os
 from dataclasses import dataclass
 from typing import Any
@@ -29,7 +30,12 @@ FORWARDED_ENV = ("MUJOCO_GL", "PYOPENGL_PLATFORM", "VGAIFOSO_CACHE", "VGAIFOSO_E
 
 
 def runtime_env() -> dict[str, Any]:
-    return {"env_vars": {k: os.environ[k] for k in FORWARDED_ENV if k in os.environ}}
+    """The driver's rendering/cache variables for every Ray process, except those the job's own
+    runtime env sets already (under `ray job submit`): Ray refuses to merge two runtime envs that
+    set the same variable, and the job's value is the one the user asked for."""
+    job = json.loads(os.environ.get("RAY_JOB_CONFIG_JSON_ENV_VAR", "{}") or "{}").get("runtime_env") or {}
+    given = job.get("env_vars") or {}
+    return {"env_vars": {k: os.environ[k] for k in FORWARDED_ENV if k in os.environ and k not in given}}
 
 
 @ray.remote(num_cpus=0)
