@@ -9,25 +9,13 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import tiny_config
+from conftest import assert_same_tree, tiny_config
 from test_trainer import make_trainer
 from vgaifoso_core.checkpoint import load_checkpoint
 from vgaifoso_core.config import PPOConfig
 from vgaifoso_core.discriminator import Discriminator
 from vgaifoso_core.divergence import SKIPPED, NonFiniteUpdate, TrainingDiverged, check_finite, gradient_norm
 from vgaifoso_core.ppo import PPOBatch, PPOLearner
-
-
-def same_tree(a, b) -> bool:
-    if isinstance(a, dict):
-        return a.keys() == b.keys() and all(same_tree(a[k], b[k]) for k in a)
-    if isinstance(a, (list, tuple)):
-        return len(a) == len(b) and all(same_tree(x, y) for x, y in zip(a, b))
-    if isinstance(a, torch.Tensor):
-        return torch.equal(a, b)
-    if isinstance(a, np.ndarray):
-        return np.array_equal(a, b)
-    return a == b
 
 
 def test_check_finite_and_gradient_norm_by_hand():
@@ -56,7 +44,7 @@ def test_ppo_update_with_a_nan_reward_is_undone_whole():
     metrics = learner.update(ppo_batch(rng), rewards, 0.1)
     assert metrics[SKIPPED] == 1.0 and "PPO loss is not finite" in metrics["skip_reason"]
     # weights, Adam moments, observation normalizer, return scaler and version: as before
-    assert same_tree(learner.state_dict(), before)
+    assert_same_tree(learner.state_dict(), before)
     assert learner.update(ppo_batch(rng), rng.random((64, 2)), 0.2).get(SKIPPED) is None  # and it goes on
 
 
@@ -69,7 +57,7 @@ def test_discriminator_update_with_a_nan_input_is_undone_whole():
     expert[:, 0] = np.nan  # an inf would be clipped to +-10 by the input normalizer; a NaN passes through
     metrics = d.update(rng.standard_normal((128, 4)), expert, rng)
     assert metrics[SKIPPED] == 1.0
-    assert same_tree(d.state_dict(), before)
+    assert_same_tree(d.state_dict(), before)
 
 
 @pytest.mark.parametrize("learner, section, skipped_key", [

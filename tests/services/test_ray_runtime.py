@@ -8,11 +8,10 @@ import signal
 
 import numpy as np
 import pytest
-import torch
 
 ray = pytest.importorskip("ray")
 
-from conftest import tiny_config  # noqa: E402
+from conftest import assert_same_tree, tiny_config  # noqa: E402
 from replay_fixtures import redis_launcher, redis_server  # noqa: E402, F401  (pytest fixtures)
 from services.coordinator import RayEngine, RuntimeOptions  # noqa: E402
 from vgaifoso_core.demos import StatesPurpose, load_demo_video, load_expert_states  # noqa: E402
@@ -84,24 +83,6 @@ def test_killed_worker_is_restarted_and_counted(ip_demos, tmp_path, local_ray):
     assert metrics["actor_restarts"] >= 1 and metrics["env_steps"] == 512
     assert ray.get(t.engine.workers[0].pid.remote()) != pid
     t.engine.close()
-
-
-def assert_same_tree(a, b, path="engine"):
-    """Nested checkpoint trees equal leaf by leaf: tensors and arrays exactly, the rest by ==."""
-    if isinstance(a, dict):
-        assert isinstance(b, dict) and a.keys() == b.keys(), path
-        for k in a:
-            assert_same_tree(a[k], b[k], f"{path}.{k}")
-    elif isinstance(a, (list, tuple)):
-        assert len(a) == len(b), path
-        for i, (x, y) in enumerate(zip(a, b)):
-            assert_same_tree(x, y, f"{path}[{i}]")
-    elif isinstance(a, torch.Tensor):
-        assert torch.equal(a, b), path
-    elif isinstance(a, np.ndarray):
-        assert np.array_equal(a, b), path
-    else:
-        assert a == b, path
 
 
 @pytest.mark.slow

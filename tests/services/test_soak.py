@@ -1,0 +1,145 @@
+"""Soak: a long Ray run on Hopper-v5 with 2 workers keeps every process's memory flat and the replay
+store within its bound.
+
+The run lasts $VGAIFOSO_SOAK_SECONDS (150 s by default, so that the suite stays short; the issue's
+30-minute soak is `VGAIFOSO_SOAK_SECONDS=1800 pytest tests/services/test_soak.py -s`). The observer's
+FIFO is small (4096 records), so the store fills early and evicts from then on; growth is measured
+from the later of 30% of the run and 10 s after the store is full, so that it is a leak, not the
+store filling up.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+import urllib.request
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[2]
+SOAK_SECONDS = float(os.environ.get("VGAIFOSO_SOAK_SECONDS", "150"))
+WARMUP_FRACTION = 0.3
+CAPACITY = 4096
+
+CONFIG = f"""
+algo = "vgaifo-so"
+total_steps = 100000000
+num_demos = 3
+eval_every = 1000000
+checkpoint_every = 5
+[env]
+id = "Hopper-v5"
+[ppo]
+rollout_steps = 256
+[observer]
+fifo_capacity = {CAPACITY}
+minibatches_per_epoch = 8
+expert_transitions_per_iteration = 256
+analysis_frames = 64
+"""
+
+
+def descendants(root: int) -> list[int]:
+    """The pids of `root`'s process tree (Ray's raylet, workers and actors started by the driver)."""
+    children: dict[int, list[int]] = {}
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                ppid = int(re.search(r"^PPid:\s+(\d+)", (entry / "status").read_text(), re.M).group(1))
+            except (OSError, AttributeError):
+                continue
+            children.setdefault(ppid, []).append(int(entry.name))
+    out, todo = [], [root]
+    while todo:
+        pid = todo.pop()
+        out.append(pid)
+        todo += children.get(pid, [])
+    return out
+
+
+def rss_bytes(pid: int) -> int | None:
+    try:
+        match = re.search(r"^VmRSS:\s+(\d+) kB", Path(f"/proc/{pid}/status").read_text(), re.M)
+    except OSError:
+        return None
+    return int(match.group(1)) * 1024 if match else None
+
+
+def command_name(pid: int) -> str:
+    try:
+        return Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")[:120]
+    except OSError:
+        return "?"
+
+
+def scrape(port: int) -> dict[str, float]:
+    text = urllib.request.urlopen(f"http://127.0.0.1:{port}/metrics", timeout=5).read().decode()
+    return {line.split("{")[0]: float(line.rsplit(" ", 1)[1]) for line in text.splitlines()
+            if line.startswith("vgaifoso_") and "{" in line}
+
+
+@pytest.mark.slow
+def test_long_run_keeps_memory_flat_and_the_store_bounded(tmp_path):
+    config = tmp_path / "soak.toml"
+    config.write_text(CONFIG)
+    demos = tmp_path / "hopper.npz"
+    cli = [sys.executable, "-m", "services.cli"]
+    subprocess.run([*cli, "demos", "record", "--env", "Hopper-v5", "--episodes", "3", "--out", str(demos)],
+                   cwd=REPO, check=True, capture_output=True, timeout=600)
+    log = tmp_path / "train.log"
+    with open(log, "w") as sink:  # a file, not a pipe: nobody drains a pipe while the test samples
+        proc = subprocess.Popen(
+            [*cli, "train", "--config", str(config), "--demos", str(demos), "--workers", "2",
+             "--envs-per-worker", "2", "--metrics-port", "0", "--out", str(tmp_path / "run")],
+            cwd=REPO, stdout=sink, stderr=subprocess.STDOUT, start_new_session=True)
+    try:
+        port = None
+        deadline = time.monotonic() + 300
+        while port is None and time.monotonic() < deadline and proc.poll() is None:
+            if match := re.search(r"metrics on http://127\.0\.0\.1:(\d+)/metrics", log.read_text()):
+                port = int(match.group(1))
+            time.sleep(0.5)
+        assert port is not None, f"the run never printed its metrics port:\n{log.read_text()[-3000:]}"
+        started = time.monotonic()
+        samples: dict[int, list[tuple[float, int]]] = {}
+        replay_max = 0.0
+        full_at = None  # when the store first held its capacity: memory is compared from then on
+        while (elapsed := time.monotonic() - started) < SOAK_SECONDS:
+            assert proc.poll() is None, f"the run ended early:\n{log.read_text()[-3000:]}"
+            for pid in descendants(proc.pid):
+                if (rss := rss_bytes(pid)) is not None:
+                    samples.setdefault(pid, []).append((elapsed, rss))
+            metrics = scrape(port)
+            replay_max = max(replay_max, metrics.get("vgaifoso_replay_records", 0.0))
+            if full_at is None and replay_max >= CAPACITY:
+                full_at = elapsed
+            time.sleep(5)
+        final = scrape(port)
+    finally:
+        os.killpg(proc.pid, signal.SIGTERM)
+        try:
+            proc.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+
+    assert full_at is not None, "the store never filled up: the run was too short to test eviction"
+    warm = max(WARMUP_FRACTION * SOAK_SECONDS, full_at + 10)
+    assert SOAK_SECONDS - warm >= 30, "too little time after the warm-up to measure growth"
+    assert final["vgaifoso_iterations_total"] >= 3
+    assert 0 < replay_max <= CAPACITY + 2 * 4  # the bound; a put may add one step's reset frames per env
+    growth = {}
+    for pid, series in samples.items():
+        after = [rss for t, rss in series if t >= warm]
+        if len(after) >= 3 and series[0][0] < warm and after[0] > 50 * 2**20:  # lived through; not a tiny helper
+            growth[pid] = (after[-1] - after[0]) / after[0]
+    assert len(growth) >= 4, "expected the driver, 2 rollout workers and the store/learner actors"
+    report = "\n".join(f"{g:+.1%} {command_name(pid)}" for pid, g in sorted(growth.items(), key=lambda kv: -kv[1]))
+    print(f"soak {SOAK_SECONDS:.0f} s, {final['vgaifoso_env_steps_total']:.0f} env steps, RSS growth after warm-up:\n"
+          + report)
+    assert max(growth.values()) < 0.10, report
