@@ -84,6 +84,7 @@ def scrape(port: int) -> dict[str, float]:
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(SOAK_SECONDS + 600)  # the run, the demo recording and Ray's start and stop
 def test_long_run_keeps_memory_flat_and_the_store_bounded(tmp_path):
     config = tmp_path / "soak.toml"
     config.write_text(CONFIG)
