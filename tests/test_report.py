@@ -1,0 +1,163 @@
+"""The report, from real (tiny) run folders: its table's numbers against the metrics files, its figures,
+the controls verdict, and what it does when pieces are missing."""
+
+from __future__ import annotations
+
+import json
+import math
+import shutil
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from conftest import tiny_config
+from vgaifoso_core.cli import main as core_main
+from vgaifoso_core.demos import StatesPurpose, load_demo_video, load_expert_states
+from vgaifoso_core.paper_numbers import env_family, paper_number
+from vgaifoso_core.report import (CURVES_FILE, DEMO_COUNT_FILE, OBSERVER_FILE, RESULTS_FILE, Series, find_runs,
+                                  group_runs, make_report, results_markdown, table_row)
+from vgaifoso_core.trainer import ImitationTrainer
+
+T975 = {1: 12.7062047, 2: 4.3026527, 3: 3.1824463}  # Student t, two-sided 95%, by degrees of freedom
+
+
+def train(root: Path, name: str, ip_demos: Path, algo: str, seed: int, **changes) -> Path:
+    cfg = tiny_config(algo, seed=seed, **changes)
+    video = load_demo_video(ip_demos, expect=cfg.env)
+    purpose = {"gaifo": StatesPurpose.GAIFO_PRIVILEGED, "vgaifo-so": StatesPurpose.OBSERVER_ANALYSIS}.get(algo)
+    states = load_expert_states(ip_demos, video, purpose) if purpose else None
+    out = root / name
+    ImitationTrainer(cfg, video, states, out, log=lambda _l: None).run()
+    return out
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory, ip_demos) -> Path:
+    """Tiny real runs on InvertedPendulum-v5: two algorithms and a control over seeds, one observer run,
+    a second demo count, a config variant, and one run still going (no summary, a half-written line)."""
+    root = tmp_path_factory.mktemp("runs")
+    for seed in (3, 4):
+        train(root, f"gaifo-s{seed}", ip_demos, "gaifo", seed)
+        train(root, f"constant-s{seed}", ip_demos, "control-constant", seed)
+    train(root, "vgaifo-so-s3", ip_demos, "vgaifo-so", 3)
+    train(root, "gaifo-1demo-s3", ip_demos, "gaifo", 3, num_demos=1)
+    base = tiny_config("gaifo")
+    train(root, "gaifo-gp-s3", ip_demos, "gaifo", 3, discriminator=replace(base.discriminator, gradient_penalty=10.0))
+    running = train(root, "gaifo-s6", ip_demos, "gaifo", 6)
+    (running / "summary.json").unlink()
+    with open(running / "metrics.jsonl", "a") as f:
+        f.write('{"iteration": 3, "env_st')
+    return root
+
+
+def metrics(run_dir: Path) -> list[dict]:
+    return [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()
+            if line.strip() and line.rstrip().endswith("}")]
+
+
+def expected(run_dirs: list[Path], target: float) -> dict:
+    """The table's numbers for these runs, worked out here from their metrics files."""
+    evals = [[r for r in metrics(d) if "normalized_return" in r] for d in run_dirs]
+    finals = np.array([e[-1]["normalized_return"] for e in evals])
+    n = len(finals)
+    half = T975[n - 1] * finals.std(ddof=1) / math.sqrt(n) if n > 1 else math.nan
+    steps = [next((r["env_steps"] for r in e if r["normalized_return"] >= target), None) for e in evals]
+    return {"mean": finals.mean(), "low": finals.mean() - half, "high": finals.mean() + half, "n": n, "steps": steps,
+            "return": np.mean([e[-1]["eval_mean_return"] for e in evals]),
+            "env_steps": np.mean([metrics(d)[-1]["env_steps"] for d in run_dirs])}
+
+
+@pytest.mark.slow
+def test_table_numbers_come_from_the_metrics_files(runs, tmp_path):
+    every = [r["normalized_return"] for d in runs.iterdir() for r in metrics(d) if "normalized_return" in r]
+    target = float(np.median(every))  # some runs reach it, some do not
+    report = make_report([runs], tmp_path, target=target)
+    rows = {r.series.label + f"/{r.series.num_demos}": r for r in report.rows}
+    assert set(rows) == {"gaifo/3", "gaifo [discriminator.gradient_penalty=10.0]/3", "gaifo/1", "vgaifo-so/3",
+                         "control-constant/3"}
+    text = (tmp_path / RESULTS_FILE).read_text()
+    groups = {"gaifo/3": ["gaifo-s3", "gaifo-s4", "gaifo-s6"], "control-constant/3": ["constant-s3", "constant-s4"],
+              "vgaifo-so/3": ["vgaifo-so-s3"], "gaifo/1": ["gaifo-1demo-s3"]}
+    for key, names in groups.items():
+        row, want = rows[key], expected([runs / n for n in names], target)
+        assert row.final.n == want["n"] == len(row.series.runs)
+        assert row.final.mean == pytest.approx(want["mean"], abs=1e-12)
+        assert row.final_return == pytest.approx(want["return"], abs=1e-9)
+        assert row.env_steps == pytest.approx(want["env_steps"])
+        assert list(row.steps_to_target) == want["steps"]
+        if want["n"] > 1:
+            assert row.final.low == pytest.approx(want["low"], abs=1e-6)
+            assert row.final.high == pytest.approx(want["high"], abs=1e-6)
+            assert f"{want['mean']:.3f} [{want['low']:.3f}, {want['high']:.3f}]" in text
+            assert row.iqm == pytest.approx(want["mean"])  # fewer than 4 runs: IQM is the mean
+        else:
+            assert f"{want['mean']:.3f} (n=1, no interval)" in text
+        reached = [s for s in want["steps"] if s is not None]
+        assert (f"{np.mean(reached):,.0f} ({len(reached)}/{want['n']})" if reached
+                else f"not reached (0/{want['n']})") in text
+    assert rows["gaifo/3"].incomplete == 1 and "(1 not finished)" in text
+    assert "3 (seeds 3, 4, 6)" in text
+    assert "steps to" in text and "## InvertedPendulum-v5" in text
+    for name in (CURVES_FILE, DEMO_COUNT_FILE, OBSERVER_FILE):
+        assert report.figures[name] is None and f"]({name})" in text
+        assert_nontrivial_png(tmp_path / name)
+
+
+def assert_nontrivial_png(path: Path) -> None:
+    import matplotlib.image as mpimg
+
+    assert path.stat().st_size > 10_000, path
+    pixels = mpimg.imread(path)[..., :3]
+    colors = np.unique((pixels.reshape(-1, 3) * 255).astype(np.uint8), axis=0)
+    assert len(colors) > 50, f"{path}: {len(colors)} colors"
+    assert (pixels < 0.5).mean() > 0.002, f"{path}: almost blank"
+
+
+@pytest.mark.slow
+def test_controls_verdict_says_whether_the_task_tests_imitation(runs, tmp_path):
+    records, _ = find_runs([runs])
+    rows = [table_row(s, target=-1e9) for s in group_runs(records)]  # every evaluation reaches this target
+    text = results_markdown(rows, [], {}, -1e9, [str(runs)])
+    assert "**The controls reach the expert**" in text and "this task does not test imitation" in text
+    assert "control-constant (3 demos) 2/2 runs" in text
+    rows = [table_row(s, target=5.0) for s in group_runs(records)]  # none does
+    text = results_markdown(rows, [], {}, 5.0, [str(runs)])
+    assert "The controls do not reach the expert (control-constant (3 demos) 0/2 runs reach 5)" in text
+    assert "does not test imitation" not in text
+
+
+@pytest.mark.slow
+def test_missing_pieces_are_skipped_with_a_note(runs, tmp_path):
+    broken = tmp_path / "in" / "broken"
+    shutil.copytree(runs / "constant-s3", broken)
+    (broken / "config.toml").write_text("algo = 5\n")
+    shutil.copytree(runs / "gaifo-s3", tmp_path / "in" / "gaifo-s3")
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / OBSERVER_FILE).write_bytes(b"a figure of some earlier report")
+    assert core_main(["report", str(tmp_path / "in"), "--out", str(out)]) == 0
+    text = (out / RESULTS_FILE).read_text()
+    assert not (out / OBSERVER_FILE).exists()  # no observer runs here: no figure, and no stale one either
+    assert "Observer L2 error on the expert's states (Fig. 5): not drawn: no run logged observer_l2_error_expert" in text
+    assert "(n=1, no interval)" in text and "1 (seed 3)" in text
+    assert "No control runs on this env" in text
+    assert f"{broken}: left out: its config.toml does not load" in text
+    assert_nontrivial_png(out / CURVES_FILE)
+    assert core_main(["report", str(tmp_path / "nowhere"), "--out", str(out)]) == 2
+    assert core_main(["report", str(broken), "--out", str(out)]) == 2  # nothing readable at all
+
+
+def test_paper_numbers_appear_only_beside_the_papers_demo_count(runs):
+    assert env_family("Hopper-v5") == "Hopper" and env_family("MyEnv") == "MyEnv"
+    assert paper_number("Hopper-v5", "vgaifo-so", 10).label() == "0.96"
+    assert paper_number("Swimmer-v5", "tcn", 10).label() == "~0.20"
+    assert paper_number("HalfCheetah-v5", "gaifo", 10).label() == "return ~4050"
+    assert paper_number("Hopper-v5", "vgaifo-so", 5) is None
+    assert paper_number("Hopper-v5", "control-constant", 10) is None
+    records, _ = find_runs([runs / "gaifo-s3"])
+    as_ten = replace(records[0], config=replace(records[0].config, num_demos=10), summary=None)
+    row = table_row(Series("InvertedPendulum-v5", "gaifo", 10, "", (as_ten,)), 0.95)
+    text = results_markdown([row], [], {}, 0.95, ["x"])
+    assert "| gaifo | 10 | 1 (seed 3) (1 not finished) |" in text and "| ~1.00 |" in text

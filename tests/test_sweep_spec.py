@@ -1,0 +1,235 @@
+"""Sweep specs: strict parsing, the layering of a run's config, and planning from real run folders."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import textwrap
+from pathlib import Path
+
+import pytest
+
+from conftest import tiny_config
+from vgaifoso_core import config as config_mod
+from vgaifoso_core.demos import StatesPurpose, load_demo_video, load_expert_states
+from vgaifoso_core.paths import REPO_ROOT
+from vgaifoso_core.sweep_spec import (RunStatus, SpecError, load_spec, move_aside_partial, parse_spec, plan_runs,
+                                      run_config, run_status)
+from vgaifoso_core.trainer import ImitationTrainer
+
+
+def write(path: Path, text: str) -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(textwrap.dedent(text))
+    return path
+
+
+@pytest.fixture
+def files(tmp_path):
+    """A base config, a per-env config, and the folder they live in (the spec's working directory)."""
+    write(tmp_path / "base.toml", """
+        eval_every = 3
+        total_steps = 4096
+        [ppo]
+        rollout_steps = 64
+        minibatches = 4
+        """)
+    write(tmp_path / "swimmer.toml", """
+        [env]
+        id = "Swimmer-v5"
+        [ppo]
+        gamma = 0.9999
+        """)
+    return tmp_path
+
+
+FULL = """
+    root = "out"
+    algos = ["gaifo", "vgaifo-so"]
+    envs = ["InvertedPendulum-v5", "Swimmer-v5"]
+    num_demos = [1, 5]
+    seeds = [0, 1]
+    total_steps = 2048
+    config = "base.toml"
+    cpus_per_run = 1
+    gpus_per_run = 0.25
+    [env_configs]
+    "Swimmer-v5" = "swimmer.toml"
+    [demos]
+    "InvertedPendulum-v5" = "ip.npz"
+    [overrides]
+    eval_episodes = 2
+    [overrides.observer]
+    epochs = 3
+    [env_overrides."Swimmer-v5".observer]
+    epochs = 20
+    """
+
+
+def test_a_full_spec_parses_and_layers_every_config_source(files):
+    spec = load_spec(write(files / "spec.toml", FULL), cwd=files)
+    assert spec.root == files / "out" and spec.config == files / "base.toml"
+    assert spec.demos == {"InvertedPendulum-v5": files / "ip.npz"}
+    assert (spec.cpus_per_run, spec.gpus_per_run, spec.total_steps) == (1.0, 0.25, 2048)
+    points = spec.points()
+    assert len(points) == 2 * 2 * 2 * 2
+    assert points[0] == ("InvertedPendulum-v5", "gaifo", 1, 0) and points[-1] == ("Swimmer-v5", "vgaifo-so", 5, 1)
+    assert spec.run_dir("Swimmer-v5", "gaifo", 5, 1) == files / "out" / "Swimmer-v5" / "gaifo" / "demos5" / "seed1"
+
+    ip = run_config(spec, "InvertedPendulum-v5", "gaifo", 5, 1)
+    sw = run_config(spec, "Swimmer-v5", "vgaifo-so", 1, 0)
+    # base file, then the env's file, then [overrides], then [env_overrides], then the grid point and total_steps.
+    assert (ip.eval_every, ip.ppo.rollout_steps, ip.eval_episodes, ip.observer.epochs) == (3, 64, 2, 3)
+    assert (ip.algo, ip.env.id, ip.num_demos, ip.seed, ip.total_steps) == ("gaifo", "InvertedPendulum-v5", 5, 1, 2048)
+    assert ip.ppo.gamma == 0.99
+    assert (sw.ppo.gamma, sw.observer.epochs, sw.eval_every, sw.env.id, sw.algo) == (0.9999, 20, 3, "Swimmer-v5", "vgaifo-so")
+
+
+def test_grids_are_a_union_taking_missing_lists_from_the_top_level(files):
+    spec = parse_spec({
+        "root": "r", "algos": ["gaifo"], "envs": ["InvertedPendulum-v5"], "num_demos": [1, 5], "seeds": [0, 1],
+        "grid": [{}, {"algos": ["control-constant", "gaifo"], "num_demos": [5]}],
+    }, cwd=files)
+    points = spec.points()
+    assert len(points) == 4 + 2  # gaifo x 2 demos x 2 seeds; control-constant x 1 x 2 (gaifo at 5 demos: once)
+    assert points.count(("InvertedPendulum-v5", "gaifo", 5, 0)) == 1
+    assert ("InvertedPendulum-v5", "control-constant", 5, 1) in points
+    assert ("InvertedPendulum-v5", "control-constant", 1, 0) not in points
+    defaults = parse_spec({"root": "r", "algos": ["tcn"], "envs": ["Hopper-v5"]}, cwd=files)
+    assert defaults.points() == [("Hopper-v5", "tcn", 10, 0)]
+
+
+@pytest.mark.parametrize("table,words", [
+    ({"algoz": ["gaifo"]}, ["unknown key 'algoz'", "valid keys"]),
+    ({"algos": "gaifo"}, ["'algos'", "must be a list"]),
+    ({"seeds": [0, "1"]}, ["'seeds'", "integer"]),
+    ({"total_steps": 1.5}, ["'total_steps'", "integer"]),
+    ({"algos": ["gaifo", "gail"]}, ["'algos'", "unknown algorithm 'gail'"]),
+    ({"seeds": [1, 1]}, ["'seeds'", "more than once"]),
+    ({"num_demos": [0]}, ["'num_demos'", "positive"]),
+    ({"num_demos": [10, 25]}, ["'num_demos'", "25 demos", "[demos]"]),
+    ({"root": None}, ["'root' is required"]),
+    ({"envs": ["../escape"]}, ["'envs'", "not allowed"]),
+    ({"gpus_per_run": -1}, ["'gpus_per_run'"]),
+    ({"env_configs": {"Hopper-v5": "x.toml"}}, ["'env_configs.Hopper-v5'", "no grid runs"]),
+    ({"demos": {"InvertedPendulum-v5": 3}}, ["'demos.InvertedPendulum-v5'", "must be a string"]),
+    ({"config": "missing.toml"}, ["'config'", "does not exist"]),
+    ({"overrides": {"ppo": {"gama": 0.9}}}, ["[overrides]", "'ppo.gama'"]),
+    ({"overrides": {"eval_every": "5"}}, ["[overrides]", "'eval_every'", "integer"]),
+    ({"env_overrides": {"InvertedPendulum-v5": {"observer": {"epochs": 0}}}}, ["env_overrides", "'observer.epochs'"]),
+    ({"env_overrides": {"InvertedPendulum-v5": 3}}, ["'env_overrides'", "one table per env"]),
+    ({"grid": [{"algos": ["gaifo"], "seed": [1]}]}, ["'grid[0].seed'"]),
+    ({"grid": {"algos": ["gaifo"]}}, ["'grid'", "array of tables"]),
+])
+def test_bad_specs_are_refused_with_the_key_named(files, table, words):
+    base = {"root": "r", "algos": ["gaifo"], "envs": ["InvertedPendulum-v5"]}
+    base.update(table)
+    base = {k: v for k, v in base.items() if v is not None}
+    spec_file = files / "bad.toml"
+    spec_file.write_text(to_toml_table(base))
+    with pytest.raises(SpecError) as err:
+        load_spec(spec_file, cwd=files)
+    message = str(err.value)
+    assert str(spec_file) in message
+    for w in words:
+        assert w in message, message
+
+
+def to_toml_table(table: dict) -> str:
+    """Just enough TOML for these tests (scalars, lists, nested tables, one array of tables)."""
+    def value(v):
+        return json.dumps(v) if not isinstance(v, bool) else str(v).lower()
+
+    lines, tables = [], []
+    for k, v in table.items():
+        if isinstance(v, dict):
+            tables.append((k, v))
+        elif isinstance(v, list) and v and all(isinstance(x, dict) for x in v):
+            tables.extend((f"[{k}]", x) for x in v)
+        else:
+            lines.append(f"{k} = {value(v)}")
+
+    def emit(name, t):
+        out = [f"[{name}]"]
+        nested = []
+        for k, v in t.items():
+            key = json.dumps(k) if "-" in k else k
+            if isinstance(v, dict):
+                nested.append((f"{name}.{key}", v))
+            else:
+                out.append(f"{key} = {value(v)}")
+        for n, t2 in nested:
+            out += emit(n, t2)
+        return out
+
+    for name, t in tables:
+        lines += emit(name, t)
+    return "\n".join(lines) + "\n"
+
+
+def test_a_config_file_for_another_env_is_refused(files):
+    with pytest.raises(SpecError, match="is a config for Swimmer-v5, not Hopper-v5"):
+        parse_spec({"root": "r", "algos": ["gaifo"], "envs": ["Hopper-v5"],
+                    "env_configs": {"Hopper-v5": "swimmer.toml"}}, cwd=files)
+
+
+def test_the_shipped_specs_load_and_plan():
+    gpu = load_spec(REPO_ROOT / "configs" / "sweeps" / "paper_gpu.toml", cwd=REPO_ROOT)
+    assert set(gpu.envs) == {"InvertedPendulum-v5", "InvertedDoublePendulum-v5", "Hopper-v5", "Walker2d-v5",
+                             "HalfCheetah-v5", "Swimmer-v5"}
+    points = gpu.points()
+    assert len(points) == 6 * 4 * 4 * 10 + 6 * 2 * 10
+    assert {a for _, a, _, _ in points} == {"vgaifo-so", "gaifo", "vgaifo", "tcn", "control-constant", "control-untrained-d"}
+    assert {k for _, _, k, _ in points} == {1, 5, 10, 20}
+    cheetah = run_config(gpu, "HalfCheetah-v5", "vgaifo-so", 10, 3)
+    assert (cheetah.total_steps, cheetah.observer.epochs, cheetah.stop_at_normalized_return) == (2_000_000, 20, 0.0)
+    assert run_config(gpu, "Hopper-v5", "vgaifo-so", 10, 3).observer.epochs == 1
+    assert run_config(gpu, "Swimmer-v5", "gaifo", 1, 0).ppo.gamma == 0.9999
+
+    cpu = load_spec(REPO_ROOT / "configs" / "sweeps" / "cpu_hour.toml", cwd=REPO_ROOT)
+    plan = plan_runs(cpu)
+    assert len(plan) == 18
+    assert {p.algo for p in plan if p.env == "InvertedPendulum-v5"} == {"vgaifo-so", "gaifo", "control-constant",
+                                                                           "control-untrained-d"}
+    assert all(p.config.stop_at_normalized_return == 0.95 and p.num_demos == 10 for p in plan)
+
+
+# -- planning on real run folders ----------------------------------------------------------------
+
+
+def train_into(run_dir: Path, cfg, ip_demos: Path) -> dict:
+    video = load_demo_video(ip_demos, expect=cfg.env)
+    states = load_expert_states(ip_demos, video, StatesPurpose.GAIFO_PRIVILEGED)
+    return ImitationTrainer(cfg, video, states, run_dir, log=lambda _l: None).run()
+
+
+def test_plan_classifies_real_folders(tmp_path, ip_demos):
+    config_mod_file = tmp_path / "tiny.toml"
+    config_mod_file.write_text(config_mod.to_toml(tiny_config("gaifo")))
+    table = {"root": str(tmp_path / "root"), "algos": ["gaifo"], "envs": ["InvertedPendulum-v5"], "num_demos": [3],
+             "seeds": [0, 1, 2, 3], "config": str(config_mod_file), "demos": {"InvertedPendulum-v5": str(ip_demos)}}
+    spec = parse_spec(table)
+    for seed in (0, 1, 2):
+        summary = train_into(spec.run_dir("InvertedPendulum-v5", "gaifo", 3, seed),
+                             run_config(spec, "InvertedPendulum-v5", "gaifo", 3, seed), ip_demos)
+        assert summary["iterations"] == 2
+    seed1 = spec.run_dir("InvertedPendulum-v5", "gaifo", 3, 1)
+    (seed1 / "summary.json").unlink()            # killed after its last checkpoint
+    seed2 = spec.run_dir("InvertedPendulum-v5", "gaifo", 3, 2)
+    (seed2 / "summary.json").unlink()            # killed before any checkpoint
+    (seed2 / "checkpoint.pt").unlink()
+    plan = plan_runs(spec)
+    assert [p.status for p in plan] == [RunStatus.COMPLETE, RunStatus.INTERRUPTED, RunStatus.PARTIAL, RunStatus.NEW]
+    assert [p.seed for p in plan] == [0, 1, 2, 3]
+    assert all(p.config_changes == () for p in plan)
+    assert plan[1].engine is None and plan[0].demos == ip_demos
+
+    # The spec changed since: a complete run keeps its own config, and the plan says where they differ.
+    changed = plan_runs(parse_spec({**table, "total_steps": 1024}))
+    assert changed[0].status is RunStatus.COMPLETE
+    assert changed[0].config_changes == ("total_steps: 512 -> 1024",)
+
+    moved = move_aside_partial(seed2)
+    assert moved.name == "metrics.jsonl.aborted-1" and run_status(seed2) is RunStatus.NEW
+    shutil.copy(moved, seed2 / "metrics.jsonl")
+    assert move_aside_partial(seed2).name == "metrics.jsonl.aborted-2"

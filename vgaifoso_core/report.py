@@ -1,0 +1,595 @@
+"""The experiment report, from run folders alone: three figures and a Markdown table.
+
+    vgaifoso report RUN_DIR_OR_SWEEP_ROOT... --out DIR
+
+- `learning_curves.png` (the paper's Fig. 4): average true return of the deterministic policy vs env
+  steps, one panel per env, mean over seeds and a 95% t-interval band; the controls dashed.
+- `demo_count.png` (Fig. 3): final normalized return vs demonstration trajectories, bars per algorithm.
+- `observer_l2.png` (Fig. 5): the observer's mean L2 error on the expert's held-out states per observer
+  update (= iteration).
+- `results.md`: per env and algorithm, the final normalized return (mean, 95% interval, IQM over seeds)
+  beside the paper's number, whether the survival-bias controls already reach the expert, and the env
+  steps to first reach the target (0.95).
+
+A run's "final" value is its last evaluation in metrics.jsonl (for a complete run that is the one in
+summary.json). Runs of one (env, algo, demo count) whose configs differ beyond the seed and the
+evaluation/checkpoint/stop settings are kept apart as variants, labelled by the keys that differ.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import zlib
+from collections import defaultdict
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from . import config as config_mod
+from .config import ALGORITHMS, ConfigError, TrainConfig
+from .paper_numbers import PAPER_ENV_STEPS, PAPER_NUM_DEMOS, paper_number
+from .stats import Curve, Interval, aggregate_curves, first_reaching, iqm, t_interval
+from .sweep_spec import CONFIG_FILE, METRICS_FILE, SUMMARY_FILE, flatten
+
+CONTROLS = ("control-constant", "control-untrained-d")
+"""The survival-bias controls (DESIGN.md section 4): they score by staying alive, not by imitating."""
+
+CURVES_FILE = "learning_curves.png"
+DEMO_COUNT_FILE = "demo_count.png"
+OBSERVER_FILE = "observer_l2.png"
+RESULTS_FILE = "results.md"
+
+# Keys that do not make two runs different experiments: the seed, and how often a run is looked at,
+# saved and stopped (a run stopped at the target still says what it reached, and when).
+VARIANT_IGNORED_KEYS = ("seed", "eval_every", "eval_episodes", "checkpoint_every", "stop_at_normalized_return",
+                        "device", "torch_threads", "expert_algo")
+VARIANT_IGNORED_PREFIXES = ("sac.",)
+
+_COLORS = dict(zip(ALGORITHMS, ("tab:red", "tab:blue", "tab:green", "tab:purple", "tab:grey", "tab:brown")))
+
+
+# -- reading run folders -------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class RunRecord:
+    """What one run folder says: its config, its metrics rows, and its summary when it finished."""
+
+    path: Path
+    config: TrainConfig
+    rows: tuple[dict, ...]
+    summary: dict | None
+
+    @property
+    def algo(self) -> str:
+        return self.config.algo
+
+    @property
+    def env(self) -> str:
+        return self.config.env.id
+
+    @property
+    def seed(self) -> int:
+        return self.config.seed
+
+    @property
+    def num_demos(self) -> int:
+        return int(self.summary["num_demos"]) if self.summary and "num_demos" in self.summary else self.config.num_demos
+
+    @property
+    def complete(self) -> bool:
+        return self.summary is not None
+
+    @property
+    def evals(self) -> list[dict]:
+        """The evaluation rows, in order."""
+        return [r for r in self.rows if "normalized_return" in r]
+
+    @property
+    def final_normalized(self) -> float | None:
+        evals = self.evals
+        return float(evals[-1]["normalized_return"]) if evals else None
+
+    @property
+    def final_return(self) -> float | None:
+        evals = self.evals
+        return float(evals[-1]["eval_mean_return"]) if evals and "eval_mean_return" in evals[-1] else None
+
+    @property
+    def env_steps(self) -> int:
+        return int(self.rows[-1]["env_steps"]) if self.rows else 0
+
+    @property
+    def wall_time_s(self) -> float:
+        if self.summary and "wall_time_s" in self.summary:
+            return float(self.summary["wall_time_s"])
+        return float(self.rows[-1].get("wall_time_s", math.nan)) if self.rows else math.nan
+
+    def steps_to(self, target: float) -> int | None:
+        """Env steps of the first evaluation at or above target (normalized), or None."""
+        evals = self.evals
+        hit = first_reaching([r["env_steps"] for r in evals], [r["normalized_return"] for r in evals], target)
+        return None if hit is None else int(hit)
+
+    def return_curve(self) -> Curve:
+        evals = [r for r in self.evals if "eval_mean_return" in r]
+        return Curve(tuple(float(r["env_steps"]) for r in evals), tuple(float(r["eval_mean_return"]) for r in evals),
+                     hold_last=self.complete)
+
+    def observer_curve(self) -> Curve:
+        rows = [r for r in self.rows if "observer_l2_error_expert" in r]
+        return Curve(tuple(float(r["iteration"]) for r in rows), tuple(float(r["observer_l2_error_expert"]) for r in rows))
+
+
+def read_jsonl(path: Path) -> list[dict]:
+    """The complete lines of a JSON-lines file (a half-written last line of a running run is left out)."""
+    rows = []
+    for line in Path(path).read_text().splitlines():
+        if line.strip():
+            try:
+                rows.append(json.loads(line))
+            except json.JSONDecodeError:
+                continue
+    return rows
+
+
+def load_run(run_dir: Path) -> RunRecord:
+    """One run folder; raises ValueError with the reason when it cannot be read."""
+    run_dir = Path(run_dir)
+    try:
+        cfg = config_mod.load_toml(run_dir / CONFIG_FILE)
+    except ConfigError as exc:
+        raise ValueError(f"its {CONFIG_FILE} does not load ({exc})") from None
+    rows = tuple(read_jsonl(run_dir / METRICS_FILE)) if (run_dir / METRICS_FILE).is_file() else ()
+    summary = json.loads((run_dir / SUMMARY_FILE).read_text()) if (run_dir / SUMMARY_FILE).is_file() else None
+    return RunRecord(run_dir, cfg, rows, summary)
+
+
+def find_runs(paths: Iterable[str | Path]) -> tuple[list[RunRecord], list[str]]:
+    """The run folders given, or found below the folders given (any folder holding metrics.jsonl),
+    and notes on what was left out and why."""
+    records, notes, seen = [], [], set()
+    for p in paths:
+        p = Path(p)
+        if not p.exists():
+            raise FileNotFoundError(f"{p} does not exist")
+        found = [p] if (p / METRICS_FILE).is_file() else sorted(m.parent for m in p.rglob(METRICS_FILE))
+        if not found:
+            notes.append(f"{p}: no run folders (no {METRICS_FILE}) found there")
+        for run_dir in found:
+            key = run_dir.resolve()
+            if key in seen:
+                continue
+            seen.add(key)
+            try:
+                records.append(load_run(run_dir))
+            except ValueError as exc:
+                notes.append(f"{run_dir}: left out: {exc}")
+    return records, notes
+
+
+# -- grouping ------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Series:
+    """The runs (seeds) of one algorithm on one env at one demo count, and one config variant."""
+
+    env: str
+    algo: str
+    num_demos: int
+    variant: str
+    runs: tuple[RunRecord, ...]
+
+    @property
+    def label(self) -> str:
+        return f"{self.algo} [{self.variant}]" if self.variant else self.algo
+
+    @property
+    def is_control(self) -> bool:
+        return self.algo in CONTROLS
+
+    def finals(self) -> list[float]:
+        return [r.final_normalized for r in self.runs if r.final_normalized is not None]
+
+
+def _variant_keys(cfg: TrainConfig) -> dict:
+    flat = flatten(config_mod.to_dict(cfg))
+    return {k: v for k, v in flat.items()
+            if k not in VARIANT_IGNORED_KEYS and not k.startswith(VARIANT_IGNORED_PREFIXES)}
+
+
+def group_runs(records: Sequence[RunRecord]) -> list[Series]:
+    """Series by (env, algo, demo count), split into variants where configs differ; envs and algos in
+    a stable order (envs as first seen, algos as in config.ALGORITHMS)."""
+    groups: dict[tuple[str, str, int], list[RunRecord]] = defaultdict(list)
+    env_order: dict[str, None] = {}
+    for r in records:
+        groups[(r.env, r.algo, r.num_demos)].append(r)
+        env_order.setdefault(r.env, None)
+    out = []
+    for (env, algo, k), runs in groups.items():
+        keyed = [(_variant_keys(r.config), r) for r in runs]
+        differing = sorted({key for a, _ in keyed for b, _ in keyed for key in set(a) | set(b) if a.get(key) != b.get(key)})
+        defaults = _variant_keys(TrainConfig())
+        variants: dict[str, list[RunRecord]] = defaultdict(list)
+        for keys, r in keyed:
+            # Labelled by the differing keys where this run is off the defaults: the plain runs keep the bare name.
+            label = ", ".join(f"{key}={keys.get(key)}" for key in differing if keys.get(key) != defaults.get(key))
+            variants[label].append(r)
+        for label, members in variants.items():
+            members.sort(key=lambda r: (r.seed, str(r.path)))
+            out.append(Series(env, algo, k, label, tuple(members)))
+    algo_rank = {a: i for i, a in enumerate(ALGORITHMS)}
+    env_rank = {e: i for i, e in enumerate(env_order)}
+    out.sort(key=lambda s: (env_rank[s.env], algo_rank.get(s.algo, len(ALGORITHMS)), s.algo, s.num_demos, s.variant))
+    return out
+
+
+def curve_demos(series: Sequence[Series], env: str) -> int:
+    """The demo count an env's curves show: the paper's 10 when there are runs with it, else the most
+    common one (ties: the largest)."""
+    counts: dict[int, int] = defaultdict(int)
+    for s in series:
+        if s.env == env:
+            counts[s.num_demos] += len(s.runs)
+    if PAPER_NUM_DEMOS in counts:
+        return PAPER_NUM_DEMOS
+    return max(counts, key=lambda k: (counts[k], k))
+
+
+# -- the table -----------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class TableRow:
+    """One line of results.md, as numbers."""
+
+    series: Series
+    # Final normalized return over the runs that have an evaluation.
+    final: Interval | None
+    iqm: float | None
+    final_return: float | None
+    # Env steps to the target, per run (None: not reached).
+    steps_to_target: tuple[int | None, ...]
+    env_steps: float
+    wall_time_s: float
+    incomplete: int
+
+    @property
+    def reached(self) -> list[int]:
+        return [s for s in self.steps_to_target if s is not None]
+
+
+def table_row(s: Series, target: float) -> TableRow:
+    finals = s.finals()
+    returns = [r.final_return for r in s.runs if r.final_return is not None]
+    return TableRow(
+        series=s,
+        final=t_interval(finals) if finals else None,
+        iqm=iqm(finals) if finals else None,
+        final_return=float(np.mean(returns)) if returns else None,
+        steps_to_target=tuple(r.steps_to(target) for r in s.runs),
+        env_steps=float(np.mean([r.env_steps for r in s.runs])),
+        wall_time_s=float(np.nanmean([r.wall_time_s for r in s.runs])) if s.runs else math.nan,
+        incomplete=sum(not r.complete for r in s.runs),
+    )
+
+
+@dataclass(frozen=True)
+class ControlVerdict:
+    """Whether an env's controls already reach the expert (then the env does not test imitation)."""
+
+    env: str
+    # (control label, runs reaching the target, runs) for each control run on this env.
+    controls: tuple[tuple[str, int, int], ...]
+
+    @property
+    def reaches_expert(self) -> bool | None:
+        """True when some control reaches the target in at least half its runs; None without controls."""
+        if not self.controls:
+            return None
+        return any(2 * hit >= n for _, hit, n in self.controls)
+
+    def sentence(self, target: float) -> str:
+        if not self.controls:
+            return ("No control runs on this env: whether it tests imitation is unknown (run control-constant and "
+                    "control-untrained-d beside it).")
+        parts = ", ".join(f"{label} {hit}/{n} runs" for label, hit, n in self.controls)
+        if self.reaches_expert:
+            return (f"**The controls reach the expert** (normalized return >= {target:g} at some evaluation: {parts}): "
+                    f"a reward that never looks at the demonstrations scores here, so **this task does not test imitation**.")
+        return f"The controls do not reach the expert ({parts} reach {target:g}): scores here come from imitation."
+
+
+def control_verdict(rows: Sequence[TableRow], env: str) -> ControlVerdict:
+    return ControlVerdict(env, tuple((f"{r.series.label} ({r.series.num_demos} demos)", len(r.reached), len(r.series.runs))
+                                     for r in rows if r.series.env == env and r.series.is_control))
+
+
+def _fmt(v: float | None, digits: int = 3) -> str:
+    return "-" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{v:.{digits}f}"
+
+
+def fmt_duration(seconds: float) -> str:
+    if math.isnan(seconds):
+        return "-"
+    if seconds < 120:
+        return f"{seconds:.0f} s"
+    if seconds < 7200:
+        return f"{seconds / 60:.1f} min"
+    return f"{seconds / 3600:.1f} h"
+
+
+def fmt_interval(iv: Interval | None) -> str:
+    if iv is None:
+        return "- (no evaluation yet)"
+    if iv.n < 2:
+        return f"{iv.mean:.3f} (n=1, no interval)"
+    return f"{iv.mean:.3f} [{iv.low:.3f}, {iv.high:.3f}]"
+
+
+def fmt_steps(row: TableRow) -> str:
+    reached, n = row.reached, len(row.steps_to_target)
+    if not reached:
+        return f"not reached (0/{n})"
+    return f"{np.mean(reached):,.0f} ({len(reached)}/{n})"
+
+
+def fmt_runs(s: Series) -> str:
+    seeds = [r.seed for r in s.runs]
+    text = f"{len(seeds)} (seed{'s' if len(seeds) > 1 else ''} {', '.join(map(str, seeds))})"
+    return text + (" †" if len(set(seeds)) < len(seeds) else "")
+
+
+def results_markdown(rows: Sequence[TableRow], notes: Sequence[str], figures: dict[str, str | None], target: float,
+                     sources: Sequence[str]) -> str:
+    """results.md: a header, the figures, one section per env (controls verdict and the table), notes."""
+    n_runs = sum(len(r.series.runs) for r in rows)
+    n_incomplete = sum(r.incomplete for r in rows)
+    lines = [
+        "# Results",
+        "",
+        f"Made by `vgaifoso report` from {n_runs} run folder{'s' if n_runs != 1 else ''} ({n_runs - n_incomplete} complete, "
+        f"{n_incomplete} still running or interrupted) under: {', '.join(f'`{s}`' for s in sources)}.",
+        "",
+        "Normalized return: 0 = uniform random actions, 1 = the demonstrations' mean return (true env reward, "
+        "deterministic policy). *Final* is each run's last evaluation; mean with a 95% Student-t interval and the "
+        "IQM (interquartile mean) over runs; n = runs (seeds). *Paper*: the authors' poster as copied in DESIGN.md "
+        f"section 4 (`-v2` envs, {PAPER_ENV_STEPS / 1e6:g}M env steps, {PAPER_NUM_DEMOS} demos, read off plots), so only "
+        f"rows with {PAPER_NUM_DEMOS} demos have one. *Steps to {target:g}*: mean env steps to the first evaluation at "
+        f"or above {target:g}, over the runs that reached it (reached/runs).",
+        "",
+    ]
+    for name, title in ((CURVES_FILE, "Learning curves (Fig. 4)"), (DEMO_COUNT_FILE, "Normalized return vs demonstrations (Fig. 3)"),
+                        (OBSERVER_FILE, "Observer L2 error on the expert's states (Fig. 5)")):
+        why_not = figures.get(name)
+        lines.append(f"![{title}]({name})" if why_not is None else f"*{title}: not drawn: {why_not}.*")
+        lines.append("")
+    envs = list(dict.fromkeys(r.series.env for r in rows))
+    for env in envs:
+        env_rows = [r for r in rows if r.series.env == env]
+        lines += [f"## {env}", "", control_verdict(rows, env).sentence(target), "",
+                  f"| algo | demos | n | final normalized, mean [95% CI] | IQM | paper | final return | steps to {target:g} | env steps | wall time |",
+                  "|---|---|---|---|---|---|---|---|---|---|"]
+        for r in env_rows:
+            s = r.series
+            paper = paper_number(s.env, s.algo, s.num_demos) if not s.variant else None
+            incomplete = f" ({r.incomplete} not finished)" if r.incomplete else ""
+            lines.append(f"| {s.label}{' (control)' if s.is_control else ''} | {s.num_demos} | {fmt_runs(s)}{incomplete} | "
+                         f"{fmt_interval(r.final)} | {_fmt(r.iqm)} | {paper.label() if paper else '-'} | "
+                         f"{_fmt(r.final_return, 1)} | {fmt_steps(r)} | {r.env_steps:,.0f} | {fmt_duration(r.wall_time_s)} |")
+        lines.append("")
+    if any(len({x.seed for x in r.series.runs}) < len(r.series.runs) for r in rows):
+        notes = [*notes, "†: several folders hold the same seed; each counts as a run in n and in the statistics."]
+    if notes:
+        lines += ["## Notes", ""] + [f"- {n}" for n in notes] + [""]
+    return "\n".join(lines)
+
+
+# -- figures -------------------------------------------------------------------------------------
+
+
+def _pyplot():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _panels(plt, n: int, width: float = 5.0, height: float = 3.6):
+    cols = min(3, n)
+    rows = -(-n // cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(max(8.5, width * cols), height * rows + 0.4), squeeze=False)
+    flat = list(axes.ravel())
+    for ax in flat[n:]:
+        ax.axis("off")
+    return fig, flat[:n]
+
+
+_VARIANT_COLORS = ("tab:orange", "tab:olive", "tab:cyan", "tab:pink", "gold", "navy", "lime", "maroon")
+
+
+def _color(s: Series) -> str:
+    """One color per algorithm; a config variant gets one of its own, the same in every figure."""
+    if not s.variant:
+        return _COLORS.get(s.algo, "black")
+    return _VARIANT_COLORS[zlib.crc32(s.label.encode()) % len(_VARIANT_COLORS)]
+
+
+def _style(s: Series) -> dict:
+    return {"color": _color(s), "ls": "--" if s.is_control else "-"}
+
+
+def _draw_band(ax, band, style: dict, label: str) -> tuple[float, float]:
+    """The mean line and, where n >= 2, the interval; returns the range of the mean (for the y limits:
+    an interval over 2 seeds is 12.7 standard errors wide and would flatten every line otherwise)."""
+    ax.plot(band.x, band.mean, label=label, lw=1.6, **style)
+    ok = band.n >= 2
+    if ok.any():
+        ax.fill_between(band.x, np.where(ok, band.low, np.nan), np.where(ok, band.high, np.nan),
+                        color=style["color"], alpha=0.18, lw=0)
+    return float(np.min(band.mean)), float(np.max(band.mean))
+
+
+def _set_ylim(ax, ranges: list[tuple[float, float]], log: bool = False) -> None:
+    if not ranges:
+        return
+    lo, hi = min(r[0] for r in ranges), max(r[1] for r in ranges)
+    if log:
+        ax.set_ylim(lo / 1.5, hi * 1.5)
+    else:
+        pad = 0.08 * (hi - lo) if hi > lo else max(1.0, abs(hi)) * 0.1
+        ax.set_ylim(lo - pad, hi + pad)
+
+
+def _label_n(s: Series, n_max: int) -> str:
+    return f"{s.label} (n={n_max})"
+
+
+def plot_learning_curves(series: Sequence[Series], out: Path) -> str | None:
+    """Average true return vs env steps, per env; returns why it was not drawn, or None."""
+    envs = list(dict.fromkeys(s.env for s in series))
+    if not envs:
+        return "no runs"
+    plt = _pyplot()
+    fig, axes = _panels(plt, len(envs))
+    for ax, env in zip(axes, envs):
+        k = curve_demos(series, env)
+        shown = [s for s in series if s.env == env and s.num_demos == k]
+        ranges = []
+        for s in shown:
+            curves = [c for c in (r.return_curve() for r in s.runs) if c.x]
+            if curves:
+                ranges.append(_draw_band(ax, aggregate_curves(curves), _style(s), _label_n(s, len(curves))))
+        drawn = len(ranges)
+        for key, style, label in (("demonstrator_return", dict(color="green", ls=":", lw=1.0), "demonstrations"),
+                                  ("random_return", dict(color="black", ls=":", lw=0.8), "random")):
+            values = [r.summary[key] for s in shown for r in s.runs if r.summary and key in r.summary]
+            if values:
+                ax.axhline(float(np.mean(values)), label=label, **style)
+                ranges.append((float(np.mean(values)),) * 2)
+        _set_ylim(ax, ranges)
+        if not drawn:
+            ax.text(0.5, 0.5, "no evaluations yet", ha="center", va="center", transform=ax.transAxes)
+        ax.set_title(f"{env} ({k} demos)")
+        ax.set_xlabel("env steps")
+        ax.set_ylabel("average return (true reward)")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7, loc="best")
+    fig.suptitle("Learning curves: mean over seeds, band = 95% t-interval; controls dashed", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return None
+
+
+def plot_demo_count(rows: Sequence[TableRow], out: Path) -> str | None:
+    """Final normalized return vs number of demos, bars per algorithm, per env."""
+    envs = list(dict.fromkeys(r.series.env for r in rows if r.final is not None))
+    if not envs:
+        return "no run has an evaluation yet"
+    plt = _pyplot()
+    fig, axes = _panels(plt, len(envs))
+    for ax, env in zip(axes, envs):
+        env_rows = [r for r in rows if r.series.env == env and r.final is not None]
+        counts = sorted({r.series.num_demos for r in env_rows})
+        labels = list(dict.fromkeys(r.series.label for r in env_rows))
+        width = 0.8 / len(labels)
+        for j, label in enumerate(labels):
+            mine = {r.series.num_demos: r for r in env_rows if r.series.label == label}
+            xs = [i - 0.4 + width * (j + 0.5) for i, k in enumerate(counts) if k in mine]
+            means = [mine[k].final.mean for k in counts if k in mine]
+            errs = [mine[k].final.half_width if mine[k].final.n >= 2 else 0.0 for k in counts if k in mine]
+            s = next(iter(mine.values())).series
+            ns = sorted({mine[k].final.n for k in mine})
+            ax.bar(xs, means, width, yerr=errs, capsize=3, color=_color(s),
+                   hatch="//" if s.is_control else None, alpha=0.6 if s.is_control else 0.9,
+                   label=f"{label} (n={'/'.join(map(str, ns))})")
+        ax.axhline(1.0, color="green", ls=":", lw=1.0)
+        ax.axhline(0.0, color="black", lw=0.6)
+        ax.set_xticks(range(len(counts)), [str(k) for k in counts])
+        ax.set_xlabel("demonstration trajectories")
+        ax.set_ylabel("final normalized return")
+        ax.set_title(env)
+        ax.grid(axis="y", alpha=0.3)
+        ax.legend(fontsize=7, loc="best")
+    fig.suptitle("Final normalized return vs demonstrations: mean over seeds, bars = 95% t-interval; controls hatched",
+                 fontsize=10)
+    fig.tight_layout()
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return None
+
+
+def plot_observer(series: Sequence[Series], out: Path) -> str | None:
+    """The observer's L2 error on the expert's states vs observer update (iteration), per env."""
+    with_data = [s for s in series if any(r.observer_curve().x for r in s.runs)]
+    envs = list(dict.fromkeys(s.env for s in with_data))
+    if not envs:
+        return "no run logged observer_l2_error_expert (only vgaifo-so and control-untrained-d have an observer, and only with the expert-states file)"
+    plt = _pyplot()
+    fig, axes = _panels(plt, len(envs))
+    for ax, env in zip(axes, envs):
+        candidates = [s for s in with_data if s.env == env]
+        k = curve_demos(candidates, env)
+        ranges = []
+        for s in (s for s in candidates if s.num_demos == k):
+            curves = [c for c in (r.observer_curve() for r in s.runs) if c.x]
+            ranges.append(_draw_band(ax, aggregate_curves(curves), _style(s), _label_n(s, len(curves))))
+        _set_ylim(ax, ranges, log=True)
+        ax.set_title(f"{env} ({k} demos)")
+        ax.set_xlabel("observer update (iteration)")
+        ax.set_ylabel("mean L2 error on expert states")
+        ax.set_yscale("log")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7, loc="best")
+    fig.suptitle("State observer on the expert's held-out states: mean over seeds, band = 95% t-interval", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return None
+
+
+# -- all of it -----------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Report:
+    """What `make_report` wrote and the numbers behind the table."""
+
+    out_dir: Path
+    rows: tuple[TableRow, ...]
+    # Figure file name -> why it was not drawn (None: drawn).
+    figures: dict[str, str | None] = field(default_factory=dict)
+    notes: tuple[str, ...] = ()
+
+    @property
+    def results(self) -> Path:
+        return self.out_dir / RESULTS_FILE
+
+
+def make_report(paths: Sequence[str | Path], out_dir: Path, target: float = 0.95) -> Report:
+    """Read the run folders under `paths` and write the three figures and results.md to `out_dir`."""
+    records, notes = find_runs(paths)
+    if not records:
+        raise ValueError(f"no readable run folders under {', '.join(map(str, paths))}"
+                         + (f" ({'; '.join(notes)})" if notes else ""))
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    series = group_runs(records)
+    rows = tuple(table_row(s, target) for s in series)
+    figures = {CURVES_FILE: plot_learning_curves(series, out_dir / CURVES_FILE),
+               DEMO_COUNT_FILE: plot_demo_count(rows, out_dir / DEMO_COUNT_FILE),
+               OBSERVER_FILE: plot_observer(series, out_dir / OBSERVER_FILE)}
+    for name, why in figures.items():
+        if why is not None and (out_dir / name).exists():
+            (out_dir / name).unlink()  # a figure from an earlier report of other runs would mislead
+    text = results_markdown(rows, notes, figures, target, [str(p) for p in paths])
+    (out_dir / RESULTS_FILE).write_text(text)
+    return Report(out_dir, rows, figures, tuple(notes))

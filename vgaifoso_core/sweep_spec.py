@@ -1,0 +1,423 @@
+"""Sweep specs (a grid of runs in one TOML file) and run planning: which runs are done, interrupted or new.
+
+A spec names lists of algorithms, envs, demo counts and seeds; the sweep runs their cross product, one
+`vgaifoso train --serial` process per run, each in its own folder with a stable name
+
+    <root>/<env>/<algo>/demos<k>/seed<s>
+
+so that running the same spec again finds every run: complete ones (summary.json) are skipped,
+interrupted ones (checkpoint.pt without summary.json) are resumed, the rest start. The format:
+
+    root = "runs/sweeps/cpu_hour"     # required: where the run folders go
+    algos = ["vgaifo-so", "gaifo"]    # required (here or in every [[grid]]): names from config.ALGORITHMS
+    envs = ["InvertedPendulum-v5"]    # required (here or in every [[grid]]): Gymnasium env ids
+    num_demos = [10]                  # demonstration trajectories (default [10]; at most 20 with the shipped demos)
+    seeds = [0, 1, 2]                 # default [0]
+    total_steps = 100000              # optional: env steps per run, over whatever the config files say
+    config = "configs/main.toml"      # optional: the base TrainConfig file of every run
+    cpus_per_run = 1.0                # Ray resources of one run (default 1 CPU, no GPU); a fractional
+    gpus_per_run = 0.0                #   GPU share lets several runs use one GPU (0.125: eight at once)
+
+    [env_configs]                     # optional: per env, a config file layered on top of `config`
+    "Swimmer-v5" = "configs/swimmer.toml"
+
+    [demos]                           # optional: per env, a demo video file (default: 20 demos of the
+    "Hopper-v5" = "demos/hopper.npz"  #   shipped expert, recorded once by the sweep and cached)
+
+    [overrides]                       # optional: any TrainConfig keys, on top of the files, for every run
+    eval_every = 5
+
+    [env_overrides."HalfCheetah-v5".observer]   # optional: TrainConfig keys for one env's runs
+    epochs = 20
+
+    [[grid]]                          # optional, repeatable: when present, the runs are the union of
+    algos = ["control-constant"]      #   these grids; each takes the top-level list for a key it omits
+    num_demos = [10]
+
+A run's config is built in this order: defaults, `config`, `env_configs[env]`, `overrides`,
+`env_overrides[env]`, then the grid point itself (algo, env id, num_demos, seed) and `total_steps`.
+Relative paths are relative to the working directory the sweep is started from (the shipped specs in
+configs/sweeps/ are meant to be run from the repository root). Parsing is strict: an unknown key or a
+value of the wrong type is refused with the key named, as for config files.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+import json
+import tomllib
+from collections.abc import Mapping
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+from . import config as config_mod
+from .config import ALGORITHMS, ConfigError, TrainConfig
+from .paths import safe_name
+
+SHIPPED_DEMO_EPISODES = 20  # what the default (shipped-expert) demo recording holds: vgaifoso_core.cli.DEFAULT_DEMO_EPISODES
+SUMMARY_FILE = "summary.json"  # the trainer's names (vgaifoso_core.trainer); repeated to keep this module light
+CHECKPOINT_FILE = "checkpoint.pt"
+METRICS_FILE = "metrics.jsonl"
+CONFIG_FILE = "config.toml"
+RUN_FILE = "run.json"
+SWEEP_CONFIG_FILE = "sweep_config.toml"
+"""The config the sweep asked for, written into the run folder and passed to `vgaifoso train --config`."""
+LOG_FILE = "train.log"
+"""The run's stdout and stderr, appended to on every start or resume."""
+
+
+class SpecError(ConfigError):
+    """A sweep spec that cannot be used; the message names the file and the key."""
+
+
+@dataclass(frozen=True)
+class _Lists:
+    """The grid keys, as the strict loader of config.py checks them."""
+
+    algos: tuple[str, ...] | None = None
+    envs: tuple[str, ...] | None = None
+    num_demos: tuple[int, ...] | None = None
+    seeds: tuple[int, ...] | None = None
+
+
+@dataclass(frozen=True)
+class _Scalars(_Lists):
+    """Top-level scalar and list keys of a spec."""
+
+    root: str | None = None
+    total_steps: int | None = None
+    config: str | None = None
+    cpus_per_run: float = 1.0
+    gpus_per_run: float = 0.0
+
+
+_TABLE_KEYS = ("env_configs", "demos", "overrides", "env_overrides", "grid")
+_SPEC_KEYS = tuple(f.name for f in dataclasses.fields(_Scalars)) + _TABLE_KEYS
+
+
+@dataclass(frozen=True)
+class Grid:
+    """One cross product of the spec."""
+
+    algos: tuple[str, ...]
+    envs: tuple[str, ...]
+    num_demos: tuple[int, ...]
+    seeds: tuple[int, ...]
+
+    def points(self) -> list[tuple[str, str, int, int]]:
+        """(env, algo, num_demos, seed), env-major, in the spec's order."""
+        return [(e, a, k, s) for e in self.envs for a in self.algos for k in self.num_demos for s in self.seeds]
+
+
+@dataclass(frozen=True)
+class SweepSpec:
+    """A parsed spec; paths are absolute (resolved against the working directory at load time)."""
+
+    # Where the run folders go.
+    root: Path
+    # The grids whose union is the sweep (one when the spec has no [[grid]]).
+    grids: tuple[Grid, ...]
+    # Env steps per run; None keeps the config files' value.
+    total_steps: int | None = None
+    # Base config file of every run.
+    config: Path | None = None
+    # Per env id: a config file layered on `config`.
+    env_configs: Mapping[str, Path] = field(default_factory=dict)
+    # Per env id: a demo video file; envs without one use the shipped expert's cached recording.
+    demos: Mapping[str, Path] = field(default_factory=dict)
+    # TrainConfig keys (TOML's nested shape) over the files, for every run.
+    overrides: Mapping[str, Any] = field(default_factory=dict)
+    # Per env id: TrainConfig keys for that env's runs.
+    env_overrides: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)
+    # Ray resources of one run.
+    cpus_per_run: float = 1.0
+    gpus_per_run: float = 0.0
+    # The spec file it came from (for messages).
+    source: Path | None = None
+
+    def points(self) -> list[tuple[str, str, int, int]]:
+        """Every (env, algo, num_demos, seed) once, in the order the grids give them."""
+        seen: dict[tuple[str, str, int, int], None] = {}
+        for grid in self.grids:
+            for point in grid.points():
+                seen.setdefault(point, None)
+        return list(seen)
+
+    @property
+    def envs(self) -> tuple[str, ...]:
+        return tuple(dict.fromkeys(e for g in self.grids for e in g.envs))
+
+    def run_dir(self, env: str, algo: str, num_demos: int, seed: int) -> Path:
+        return self.root / run_name(env, algo, num_demos, seed)
+
+
+def run_name(env: str, algo: str, num_demos: int, seed: int) -> str:
+    """The stable relative folder of one grid point."""
+    return f"{safe_name(env, 'env id')}/{safe_name(algo, 'algo')}/demos{num_demos}/seed{seed}"
+
+
+# -- parsing -------------------------------------------------------------------------------------
+
+
+def load_spec(path: str | Path, cwd: Path | None = None) -> SweepSpec:
+    """Read and check a spec file; relative paths in it are resolved against `cwd` (default: the current one)."""
+    path = Path(path)
+    try:
+        table = tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        raise SpecError(f"sweep spec {path} does not exist") from None
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        raise SpecError(f"sweep spec {path} is not valid TOML: {exc}") from None
+    try:
+        return parse_spec(table, cwd=cwd, source=path)
+    except SpecError as exc:
+        raise SpecError(f"sweep spec {path}: {exc}") from None
+    except ConfigError as exc:
+        raise SpecError(f"sweep spec {path}: {exc}") from None
+
+
+def _table_of_strings(value: Any, key: str) -> dict[str, str]:
+    if not isinstance(value, dict):
+        raise SpecError(f"key '{key}' must be a table of env id = \"path\", got {type(value).__name__}")
+    for k, v in value.items():
+        if not isinstance(v, str):
+            raise SpecError(f"key '{key}.{k}' must be a string (a file path), got {type(v).__name__} {v!r}")
+    return dict(value)
+
+
+def _check_lists(lists: _Lists, where: str) -> None:
+    for name in ("algos", "envs", "num_demos", "seeds"):
+        values = getattr(lists, name)
+        if values is None:
+            continue
+        if not values:
+            raise SpecError(f"key '{where}{name}' must not be empty")
+        dupes = sorted({str(v) for v in values if values.count(v) > 1})
+        if dupes:
+            raise SpecError(f"key '{where}{name}' lists {dupes[0]} more than once")
+    for algo in lists.algos or ():
+        if algo not in ALGORITHMS:
+            raise SpecError(f"key '{where}algos' has an unknown algorithm {algo!r}; choose from {', '.join(ALGORITHMS)}")
+    for env in lists.envs or ():
+        try:
+            safe_name(env, "env id")
+        except ValueError as exc:
+            raise SpecError(f"key '{where}envs': {exc}") from None
+    for k in lists.num_demos or ():
+        if k < 1:
+            raise SpecError(f"key '{where}num_demos' must hold positive counts, got {k}")
+    for s in lists.seeds or ():
+        if s < 0:
+            raise SpecError(f"key '{where}seeds' must hold seeds >= 0, got {s}")
+
+
+def parse_spec(table: dict[str, Any], cwd: Path | None = None, source: Path | None = None) -> SweepSpec:
+    """A spec from its TOML table (see the module docstring for the keys)."""
+    cwd = Path.cwd() if cwd is None else Path(cwd)
+    unknown = sorted(set(table) - set(_SPEC_KEYS))
+    if unknown:
+        raise SpecError(f"unknown key '{unknown[0]}'; valid keys: {', '.join(_SPEC_KEYS)}")
+    top: _Scalars = config_mod._build(_Scalars, {k: v for k, v in table.items() if k not in _TABLE_KEYS})
+    _check_lists(top, "")
+    if top.root is None:
+        raise SpecError("key 'root' is required: the folder the run folders go to")
+    if top.total_steps is not None and top.total_steps < 1:
+        raise SpecError("key 'total_steps' must be positive")
+    if top.cpus_per_run <= 0:
+        raise SpecError("key 'cpus_per_run' must be positive")
+    if top.gpus_per_run < 0:
+        raise SpecError("key 'gpus_per_run' must be >= 0")
+
+    raw_grids = table.get("grid")
+    if raw_grids is not None and (not isinstance(raw_grids, list) or not all(isinstance(g, dict) for g in raw_grids)):
+        raise SpecError("key 'grid' must be an array of tables ([[grid]] sections)")
+    grids = []
+    for i, raw in enumerate(raw_grids or [{}]):
+        where = f"grid[{i}]." if raw_grids else ""
+        part: _Lists = config_mod._build(_Lists, raw, prefix=where)
+        _check_lists(part, where)
+        algos, envs = part.algos or top.algos, part.envs or top.envs
+        for name, value in (("algos", algos), ("envs", envs)):
+            if not value:
+                raise SpecError(f"key '{name}' is required (at the top level, or in every [[grid]])")
+        grids.append(Grid(algos, envs, part.num_demos or top.num_demos or (10,), part.seeds or top.seeds or (0,)))
+    all_envs = {e for g in grids for e in g.envs}
+
+    def resolve(p: str) -> Path:
+        q = Path(p).expanduser()
+        return q if q.is_absolute() else (cwd / q).resolve()
+
+    per_env: dict[str, dict[str, Path]] = {}
+    for key in ("env_configs", "demos"):
+        paths = _table_of_strings(table.get(key, {}), key)
+        stray = sorted(set(paths) - all_envs)
+        if stray:
+            raise SpecError(f"key '{key}.{stray[0]}' names an env that no grid runs; envs: {', '.join(sorted(all_envs))}")
+        per_env[key] = {env: resolve(p) for env, p in paths.items()}
+    for env, path in per_env["env_configs"].items():
+        if not path.is_file():
+            raise SpecError(f"key 'env_configs.{env}': config file {path} does not exist")
+    for g in grids:
+        shipped = [e for e in g.envs if e not in per_env["demos"]]
+        if shipped and max(g.num_demos) > SHIPPED_DEMO_EPISODES:
+            raise SpecError(f"key 'num_demos' asks for {max(g.num_demos)} demos on {shipped[0]}; the shipped "
+                            f"expert's recording holds {SHIPPED_DEMO_EPISODES}: give a [demos] file with more")
+
+    overrides = table.get("overrides", {})
+    if not isinstance(overrides, dict):
+        raise SpecError(f"key 'overrides' must be a table of config keys, got {type(overrides).__name__}")
+    env_overrides = table.get("env_overrides", {})
+    if not isinstance(env_overrides, dict) or not all(isinstance(v, dict) for v in env_overrides.values()):
+        raise SpecError("key 'env_overrides' must hold one table per env id ([env_overrides.\"Hopper-v5\"])")
+    stray = sorted(set(env_overrides) - all_envs)
+    if stray:
+        raise SpecError(f"key 'env_overrides.{stray[0]}' names an env that no grid runs")
+    config_path = resolve(top.config) if top.config else None
+    if config_path is not None and not config_path.is_file():
+        raise SpecError(f"key 'config': config file {config_path} does not exist")
+    spec = SweepSpec(root=resolve(top.root), grids=tuple(grids), total_steps=top.total_steps, config=config_path,
+                     env_configs=per_env["env_configs"], demos=per_env["demos"], overrides=overrides,
+                     env_overrides=env_overrides, cpus_per_run=top.cpus_per_run, gpus_per_run=top.gpus_per_run,
+                     source=source)
+    # Build one config per env now, so a bad override or file fails before anything runs.
+    for env in spec.envs:
+        run_config(spec, env, grids[0].algos[0], grids[0].num_demos[0], grids[0].seeds[0])
+    return spec
+
+
+# -- one run's config ----------------------------------------------------------------------------
+
+
+def _prefixed(exc: ConfigError, where: str) -> SpecError:
+    return SpecError(f"{where}: {exc}")
+
+
+def run_config(spec: SweepSpec, env: str, algo: str, num_demos: int, seed: int) -> TrainConfig:
+    """The resolved TrainConfig of one grid point (layering order: the module docstring)."""
+    cfg = TrainConfig()
+    if spec.config is not None:
+        cfg = config_mod.load_toml(spec.config, cfg)
+    env_file = spec.env_configs.get(env)
+    if env_file is not None:
+        named = tomllib.loads(env_file.read_text()).get("env", {}).get("id")
+        if named is not None and named != env:
+            raise SpecError(f"key 'env_configs.{env}': {env_file} is a config for {named}, not {env}")
+        cfg = config_mod.load_toml(env_file, cfg)
+    try:
+        cfg = config_mod.from_dict(dict(spec.overrides), cfg)
+    except ConfigError as exc:
+        raise _prefixed(exc, "in [overrides]") from None
+    try:
+        cfg = config_mod.from_dict(dict(spec.env_overrides.get(env, {})), cfg)
+    except ConfigError as exc:
+        raise _prefixed(exc, f"in [env_overrides.\"{env}\"]") from None
+    changes: dict[str, Any] = {"algo": algo, "num_demos": num_demos, "seed": seed, "env": replace(cfg.env, id=env)}
+    if spec.total_steps is not None:
+        changes["total_steps"] = spec.total_steps
+    return replace(cfg, **changes)
+
+
+def flatten(table: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
+    """{'ppo': {'gamma': 0.99}} -> {'ppo.gamma': 0.99}."""
+    out: dict[str, Any] = {}
+    for k, v in table.items():
+        if isinstance(v, Mapping):
+            out.update(flatten(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+def config_differences(a: TrainConfig, b: TrainConfig) -> list[str]:
+    """The dotted keys where two configs differ, with both values: ['total_steps: 1000 -> 2000']."""
+    fa, fb = flatten(config_mod.to_dict(a)), flatten(config_mod.to_dict(b))
+    return [f"{k}: {fa.get(k)} -> {fb.get(k)}" for k in sorted(set(fa) | set(fb)) if fa.get(k) != fb.get(k)]
+
+
+# -- planning ------------------------------------------------------------------------------------
+
+
+class RunStatus(str, enum.Enum):
+    """What the sweep does with a grid point, from its folder alone."""
+
+    # summary.json exists: skipped.
+    COMPLETE = "complete"
+    # checkpoint.pt without summary.json: resumed with `vgaifoso train --resume`.
+    INTERRUPTED = "interrupted"
+    # metrics.jsonl without a checkpoint (killed before its first one): its metrics are moved aside
+    # (metrics.jsonl.aborted-N, never deleted) and the run starts over.
+    PARTIAL = "partial"
+    # Nothing there yet: started.
+    NEW = "new"
+
+
+@dataclass(frozen=True)
+class PlannedRun:
+    """One grid point and what its folder says about it."""
+
+    env: str
+    algo: str
+    num_demos: int
+    seed: int
+    run_dir: Path
+    # The config the spec asks for (a resumed run keeps the config of its checkpoint).
+    config: TrainConfig
+    # The spec's demo file for this env, or None for the shipped expert's cached recording.
+    demos: Path | None
+    status: RunStatus
+    # For an interrupted run: the engine it ran on (run.json), which its resume must use.
+    engine: str | None = None
+    # Where the folder's saved config differs from the spec's (the folder's wins: it is skipped or resumed as is).
+    config_changes: tuple[str, ...] = ()
+
+    @property
+    def name(self) -> str:
+        return run_name(self.env, self.algo, self.num_demos, self.seed)
+
+
+def run_status(run_dir: Path) -> RunStatus:
+    run_dir = Path(run_dir)
+    if (run_dir / SUMMARY_FILE).is_file():
+        return RunStatus.COMPLETE
+    if (run_dir / CHECKPOINT_FILE).is_file():
+        return RunStatus.INTERRUPTED
+    metrics = run_dir / METRICS_FILE
+    if metrics.is_file() and metrics.stat().st_size > 0:
+        return RunStatus.PARTIAL
+    return RunStatus.NEW
+
+
+def _saved_config(run_dir: Path) -> TrainConfig | None:
+    try:
+        return config_mod.load_toml(run_dir / CONFIG_FILE)
+    except ConfigError:
+        return None
+
+
+def plan_runs(spec: SweepSpec) -> list[PlannedRun]:
+    """Every grid point of the spec with its status, in the spec's order."""
+    planned = []
+    for env, algo, k, seed in spec.points():
+        run_dir = spec.run_dir(env, algo, k, seed)
+        cfg = run_config(spec, env, algo, k, seed)
+        status = run_status(run_dir)
+        engine, changes = None, ()
+        if status in (RunStatus.COMPLETE, RunStatus.INTERRUPTED):
+            saved = _saved_config(run_dir)
+            changes = tuple(config_differences(saved, cfg)) if saved is not None else ("config.toml unreadable",)
+        if status is RunStatus.INTERRUPTED and (run_dir / RUN_FILE).is_file():
+            engine = json.loads((run_dir / RUN_FILE).read_text()).get("engine")
+        planned.append(PlannedRun(env, algo, k, seed, run_dir, cfg, spec.demos.get(env), status, engine, changes))
+    return planned
+
+
+def move_aside_partial(run_dir: Path) -> Path:
+    """Rename a partial run's metrics.jsonl to metrics.jsonl.aborted-N (first free N); returns the new path."""
+    n = 1
+    while (Path(run_dir) / f"{METRICS_FILE}.aborted-{n}").exists():
+        n += 1
+    target = Path(run_dir) / f"{METRICS_FILE}.aborted-{n}"
+    (Path(run_dir) / METRICS_FILE).rename(target)
+    return target
