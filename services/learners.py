@@ -25,6 +25,10 @@ from vgaifoso_core.seeding import resolve_device, seed_everything
 from .replay.store import Key
 from .store_view import StoreReplayView
 
+OBSERVER_REJECTED_KEY = "observer_replay_rejected_records"
+"""Corrupt records the observer learner's store client skipped so far; the reward learner adds them
+to its own in `replay_rejected_records` (each Ray actor opens the store itself)."""
+
 
 @dataclass
 class TransitionBatch:
@@ -57,7 +61,9 @@ class ObserverLearner:
         return self.role.predict_demo(indices)
 
     def analysis(self) -> dict[str, float]:
-        return self.role.analysis()
+        """The observer analysis, and the corrupt records this learner's store client skipped so far
+        (analysis is the last call of an iteration's update, so the count covers its predictions)."""
+        return {**self.role.analysis(), OBSERVER_REJECTED_KEY: float(self.view.store.rejected_count)}
 
     def state_dict(self) -> dict:
         return self.role.state_dict()
@@ -124,7 +130,9 @@ class RewardLearner:
         if self.view is not None:
             metrics["replay_records"] = float(self.view.store.size())
             metrics["replay_bytes"] = float(self.view.store.bytes_used())
-            metrics["replay_rejected_records"] = float(self.view.store.rejected_count)
+            # This learner's store client's rejections, plus those of a separate observer learner's.
+            metrics["replay_rejected_records"] = (float(self.view.store.rejected_count)
+                                                  + metrics.pop(OBSERVER_REJECTED_KEY, 0.0))
         return rewards, metrics
 
     def state_dict(self) -> dict:

@@ -71,8 +71,9 @@ class StoreReplayView:
             if len(batch.keys) != len(wanted):
                 gone = sorted(set(wanted) - {tuple(k) for k in batch.keys})[:3]
                 raise LookupError(
-                    f"{len(wanted) - len(batch.keys)} records of this iteration are no longer in the replay store "
-                    f"(e.g. {gone}): its capacity is too small for one iteration of all workers; raise observer.fifo_capacity")
+                    f"{len(wanted) - len(batch.keys)} records of this iteration are no longer readable in the replay "
+                    f"store (e.g. {gone}): evicted, as its capacity is too small for one iteration of all workers "
+                    f"(raise observer.fifo_capacity), or corrupt ({self.store.rejected_count} records rejected so far)")
             self._remember(np.array(missing), stack, batch.stacks, batch.states)
         out = np.stack([self._stacks[(int(h), stack)] for h in flat])
         return out.reshape(*handles.shape, *out.shape[1:])

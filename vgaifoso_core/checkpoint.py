@@ -65,7 +65,9 @@ def save_checkpoint(path: str | Path, tree: dict) -> Path:
     return path
 
 
-def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") -> dict:
+def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu", require: tuple[str, ...] = ()) -> dict:
+    """The tree saved at `path`; CheckpointError if the file is missing, unreadable, or lacks a key of
+    `require` (a file of another kind, e.g. a policy.pt where a training checkpoint belongs)."""
     path = Path(path)
     if not path.is_file():
         raise CheckpointError(f"checkpoint {path} does not exist")
@@ -76,4 +78,8 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
                               "resume from an earlier checkpoint or start a new run") from None
     if not isinstance(tree, dict):
         raise CheckpointError(f"checkpoint {path} does not hold a checkpoint dict")
+    missing = [key for key in require if key not in tree]
+    if missing:
+        raise CheckpointError(f"checkpoint {path} is not a file of the expected kind (no '{missing[0]}'); "
+                              "resume from an earlier checkpoint or start a new run")
     return _decode(tree)

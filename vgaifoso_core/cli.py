@@ -112,6 +112,12 @@ def default_demos(env_cfg: EnvConfig) -> Path:
 
 
 RUN_FILE = "run.json"  # what a run folder needs to be resumed: where its demos are, which engine ran it
+CHECKPOINT_KEYS = ("config", "iteration", "wall_time_s", "engine")  # what `ImitationTrainer.restore` reads
+
+
+def _not_a_run(out: Path) -> ValueError:
+    return ValueError(f"--resume {out}: not a run folder with a checkpoint, so nothing to resume; pass a folder "
+                      "that `vgaifoso train` wrote, or drop --resume to start a new run")
 
 
 def cmd_train(args: argparse.Namespace, engine_factory=None, listeners=None, engine_kind: str = "serial") -> int:
@@ -126,8 +132,8 @@ def cmd_train(args: argparse.Namespace, engine_factory=None, listeners=None, eng
         out = Path(resume)
         run = json.loads((out / RUN_FILE).read_text()) if (out / RUN_FILE).is_file() else None
         if run is None or not (out / CHECKPOINT_FILE).is_file():
-            raise ValueError(f"{out} is not a run folder with a checkpoint; nothing to resume")
-        tree = load_checkpoint(out / CHECKPOINT_FILE)
+            raise _not_a_run(out)
+        tree = load_checkpoint(out / CHECKPOINT_FILE, require=CHECKPOINT_KEYS)
         cfg = config_mod.from_dict(tree["config"])
         for flag, have in (("algo", cfg.algo), ("env", cfg.env.id)):
             asked = getattr(args, flag, None)
@@ -260,6 +266,8 @@ def build_parser() -> argparse.ArgumentParser:
 def resolve_config(args: argparse.Namespace) -> TrainConfig:
     """The run's config: from its checkpoint when resuming, else the file and the flags."""
     if getattr(args, "resume", None):
+        if not (Path(args.resume) / "config.toml").is_file():
+            raise _not_a_run(Path(args.resume))
         return config_mod.load_toml(Path(args.resume) / "config.toml")
     return _with_overrides(_load_config(args.config), args)
 

@@ -21,11 +21,15 @@ def cache_dir() -> Path:
     return path
 
 
-_SAFE_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$")
+_SAFE_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,127}")
 
 
 def safe_name(name: str, what: str = "name") -> str:
-    """A single path component made of [A-Za-z0-9._-], so it cannot escape the folder it is joined to."""
-    if not _SAFE_NAME.match(name) or ".." in name:
-        raise ValueError(f"{what} {name!r} is not allowed: use letters, digits, '.', '_' or '-' (no '/', no '..')")
+    """A single path component made of [A-Za-z0-9._-], so it cannot escape the folder it is joined to.
+
+    fullmatch, not match: `$` also matches before a trailing newline, which would let "x\n" through.
+    """
+    if not isinstance(name, str) or not _SAFE_NAME.fullmatch(name) or ".." in name:
+        raise ValueError(f"{what} {name!r} is not allowed: use 1 to 128 letters, digits, '.', '_' or '-', starting "
+                         "with a letter or digit (no '/', no '..')")
     return name

@@ -155,7 +155,9 @@ class RedisStore(ReplayStore):
             try:
                 return fn()
             except AuthenticationError as err:
-                raise StoreAuthError(f"Redis at {self.where} refused the credentials in the URL: {err}") from None
+                raise StoreAuthError(f"Redis at {self.where} refused the credentials in the URL: "
+                                     f"{str(err).rstrip('.')}; put the server's password in it, as "
+                                     "redis://:PASSWORD@host:port/db") from None
             except OutOfMemoryError as err:
                 raise StoreFullError(
                     f"Redis at {self.where} is out of memory (maxmemory reached, noeviction) during {what}: "
@@ -166,7 +168,8 @@ class RedisStore(ReplayStore):
                 if attempt + 1 < self.max_attempts:
                     time.sleep(min(self.max_backoff_s, self.backoff_s * 2**attempt))
         raise StoreUnavailableError(
-            f"cannot reach Redis at {self.where} ({what}, {self.max_attempts} attempts): {last}"
+            f"cannot reach Redis at {self.where} ({what}, {self.max_attempts} attempts): {str(last).rstrip('.')}; "
+            "check that the server is running and that the URL's host and port are its own"
         ) from None
 
     @staticmethod
@@ -186,6 +189,23 @@ class RedisStore(ReplayStore):
             self._rejected += 1  # a valid record under the wrong key is as useless as garbage
             return None
         return rec
+
+    def check_room(self, records: int, record_bytes: int) -> None:
+        """StoreFullError now if the server's maxmemory cannot take `records` more records of at least
+        `record_bytes` each, so that a run too big for the server fails at its start, not when it fills.
+        A server without maxmemory, or one that refuses INFO (ACLs), is not checked."""
+        try:
+            info = self._call("info", lambda: self._client.info("memory"))
+        except redis.ResponseError:
+            return
+        limit, used = int(info.get("maxmemory", 0)), int(info.get("used_memory", 0))
+        need = records * record_bytes
+        if limit and used + need > limit:
+            mib = 2**20
+            raise StoreFullError(
+                f"Redis at {self.where} has {max(limit - used, 0) / mib:.1f} MiB free under its maxmemory of "
+                f"{limit / mib:.1f} MiB, but {records} records of this run take at least {need / mib:.1f} MiB: "
+                "raise the server's maxmemory or lower the replay capacity (observer.fifo_capacity)")
 
     # -- writes -----------------------------------------------------------------------------------
 

@@ -1,0 +1,400 @@
+"""Bad input, refused the same way everywhere: one `vgaifoso: error:` line that names the problem and
+the fix, exit status 2, no traceback, and nothing written or overwritten.
+
+Every case runs the real `vgaifoso` command in a subprocess, on real files (demos recorded from the
+shipped expert, a run folder written by a real tiny run) and real redis-server processes. The harness
+snapshots the case's folder, the cache and the shared inputs (names, sizes, mtimes) before and after: a
+refusal that leaves a half-made run folder or touches an existing one fails, whatever its message says.
+
+Corrupt records inside Redis are not a refusal but a skip: the last test checks that a learner's
+iteration over a store holding garbage and wrong-schema records goes on, and that they are counted.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import io
+import os
+import shutil
+import socket
+import subprocess
+import sys
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import msgpack
+import numpy as np
+import pytest
+from conftest import tiny_config
+from replay_fixtures import RedisLauncher, redis_launcher, redis_server  # noqa: F401  (pytest fixtures)
+from replay_helpers import PASSWORD, free_port
+
+REPO = Path(__file__).resolve().parents[2]
+
+TINY_CONFIG = """\
+seed = 3
+num_demos = 1
+eval_episodes = 1
+[env]
+num_envs = 2
+[ppo]
+rollout_steps = 64
+minibatches = 4
+epochs = 1
+[observer]
+minibatches_per_epoch = 1
+batch_size = 32
+fifo_capacity = 512
+expert_transitions_per_iteration = 64
+analysis_frames = 32
+[discriminator]
+batch_size = 32
+epochs = 1
+"""
+"""Two iterations of 128 steps: what a case needs to get as far as training would start."""
+
+TRAIN = ("train", "--serial", "--algo", "vgaifo-so", "--env", "InvertedPendulum-v5", "--config", "{config}",
+         "--demos", "{demos}", "--total-steps", "256", "--out", "{out}")
+"""A valid serial run; each case swaps in one bad piece."""
+RAY_TRAIN = tuple(a for a in TRAIN if a != "--serial") + ("--workers", "1", "--envs-per-worker", "1")
+RESUME = ("train", "--serial", "--resume", "{run}")
+
+
+def vgaifoso(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "services.cli", *args], capture_output=True, text=True, cwd=REPO,
+                          timeout=300)
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory, ip_demos) -> Path:
+    """A finished run folder of a real (serial, non-visual, two-iteration) GAIfO run."""
+    root = tmp_path_factory.mktemp("tiny-run")
+    (root / "c.toml").write_text(TINY_CONFIG)
+    proc = vgaifoso("train", "--serial", "--algo", "gaifo", "--env", "InvertedPendulum-v5", "--config",
+                    str(root / "c.toml"), "--demos", str(ip_demos), "--total-steps", "256", "--out", str(root / "run"))
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return root / "run"
+
+
+@dataclass
+class Bench:
+    """What a case's `prepare` may use: its own folder, the good inputs, Redis servers on demand."""
+
+    tmp: Path
+    demos: Path
+    tiny_run: Path
+    request: pytest.FixtureRequest
+    checks: list[Callable[[], None]] = field(default_factory=list)  # more assertions, after the command
+    cleanups: list[Callable[[], object]] = field(default_factory=list)  # then these (close, stop)
+
+    def copy_run(self) -> Path:
+        run = self.tmp / "run"
+        shutil.copytree(self.tiny_run, run)
+        return run
+
+    def launcher(self) -> RedisLauncher:
+        return self.request.getfixturevalue("redis_launcher")
+
+    def write(self, name: str, data: bytes | str) -> Path:
+        path = self.tmp / name
+        path.write_bytes(data) if isinstance(data, bytes) else path.write_text(data)
+        return path
+
+
+# -- preparing the bad input ---------------------------------------------------------------------
+
+
+def nothing(b: Bench) -> dict[str, str]:
+    return {}
+
+
+def truncated_demos(b: Bench) -> dict[str, str]:
+    data = b.demos.read_bytes()
+    return {"demos": str(b.write("demos.npz", data[: len(data) // 2]))}
+
+
+def garbage_demos(b: Bench) -> dict[str, str]:
+    return {"demos": str(b.write("demos.npz", np.random.default_rng(0).bytes(4096)))}
+
+
+def tampered_demos(b: Bench) -> dict[str, str]:
+    """A well-formed npz whose frames differ in one byte from what the metadata's checksum says."""
+    with np.load(b.demos, allow_pickle=False) as npz:
+        arrays = {k: npz[k].copy() for k in npz.files}
+    arrays["frames"][0, 0, 0, 0] ^= 0xFF
+    buffer = io.BytesIO()
+    np.savez_compressed(buffer, **arrays)
+    return {"demos": str(b.write("demos.npz", buffer.getvalue()))}
+
+
+def small_frame_demos(b: Bench) -> dict[str, str]:
+    """The same episodes saved as 32x32 demos (every other pixel), by the real writer."""
+    from vgaifoso_core.demos import load_demo_video, save_demos
+
+    video = load_demo_video(b.demos)
+    small = dataclasses.replace(video, frames=np.ascontiguousarray(video.frames[:, ::2, ::2]), frame_height=32,
+                                frame_width=32, source=None)
+    return {"demos": str(save_demos(b.tmp / "demos32.npz", small))}
+
+
+def config_file(old: str, new: str) -> Callable[[Bench], dict[str, str]]:
+    """The tiny config with `old` replaced by `new`."""
+    assert old in TINY_CONFIG
+
+    def prepare(b: Bench) -> dict[str, str]:
+        return {"config": str(b.write("bad.toml", TINY_CONFIG.replace(old, new, 1)))}
+    return prepare
+
+
+def run_folder(b: Bench) -> dict[str, str]:
+    return {"run": str(b.copy_run())}
+
+
+def truncated_checkpoint(b: Bench) -> dict[str, str]:
+    run = b.copy_run()
+    data = (run / "checkpoint.pt").read_bytes()
+    (run / "checkpoint.pt").write_bytes(data[: len(data) // 3])
+    return {"run": str(run)}
+
+
+def foreign_checkpoint(b: Bench) -> dict[str, str]:
+    """A readable checkpoint of another kind (the run's policy.pt) where the training checkpoint belongs."""
+    run = b.copy_run()
+    shutil.copyfile(run / "policy.pt", run / "checkpoint.pt")
+    return {"run": str(run)}
+
+
+def not_a_run(b: Bench) -> dict[str, str]:
+    (b.tmp / "notes").mkdir()
+    b.write("notes/readme.txt", "not a run\n")
+    return {"run": str(b.tmp / "notes")}
+
+
+def unreachable_redis(b: Bench) -> dict[str, str]:
+    return {"url": f"redis://:{PASSWORD}@127.0.0.1:{free_port()}/0"}
+
+
+def wrong_password(b: Bench) -> dict[str, str]:
+    server = b.request.getfixturevalue("redis_server")
+    return {"url": f"redis://:wrong@127.0.0.1:{server.port}/0"}
+
+
+def full_redis(b: Bench) -> dict[str, str]:
+    """A server whose maxmemory (2 MB) cannot take the run's FIFO (512 frames of 64x64x3, 6 MB)."""
+    server = b.launcher().start(maxmemory="2mb")
+    b.checks.append(lambda: nothing_stored(server.url))
+    b.cleanups.append(server.stop)
+    return {"url": server.url}
+
+
+def nothing_stored(url: str) -> None:
+    import redis
+
+    with redis.Redis.from_url(url) as client:
+        assert client.dbsize() == 0, "a refused run left keys in Redis"
+
+
+def port_in_use(b: Bench) -> dict[str, str]:
+    sock = socket.socket()
+    sock.bind(("127.0.0.1", 0))
+    sock.listen()
+    b.cleanups.append(sock.close)
+    return {"port": str(sock.getsockname()[1])}
+
+
+# -- the table -----------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Case:
+    name: str
+    prepare: Callable[[Bench], dict[str, str]]
+    argv: tuple[str, ...]  # after `vgaifoso`; {placeholders} from the harness and from prepare
+    expect: tuple[str, ...]  # fragments of the error line: the problem, and the fix where there is one
+
+
+def swap(base: tuple[str, ...], **flags: str) -> tuple[str, ...]:
+    """`base` with the values of some flags replaced (or appended): swap(TRAIN, env="Hopper-v5")."""
+    argv = list(base)
+    for name, value in flags.items():
+        flag = "--" + name.replace("_", "-")
+        if flag in argv:
+            argv[argv.index(flag) + 1] = value
+        else:
+            argv += [flag, value]
+    return tuple(argv)
+
+
+RECORD_FIX = "record the demos again with `vgaifoso demos record"
+
+CASES = [
+    Case("demos-missing", nothing, swap(TRAIN, demos="{tmp}/absent.npz"), ("does not exist", RECORD_FIX)),
+    Case("demos-truncated", truncated_demos, TRAIN, ("is corrupt or truncated", "restore it from a copy", RECORD_FIX)),
+    Case("demos-garbage", garbage_demos, TRAIN, ("is corrupt or truncated", RECORD_FIX)),
+    Case("demos-tampered", tampered_demos, TRAIN, ("fails its checksum", RECORD_FIX)),
+    Case("demos-other-env", nothing, swap(TRAIN, env="InvertedDoublePendulum-v5"),
+         ("recorded for InvertedPendulum-v5 but this run is on InvertedDoublePendulum-v5",
+          "vgaifoso demos record --env InvertedDoublePendulum-v5")),
+    Case("demos-other-frame-size", small_frame_demos, TRAIN,
+         ("has 32x32 frames but this run renders 64x64", "set them to 32x32 or record demos at 64x64")),
+    Case("demos-other-stack", config_file("[env]\n", "[env]\nframe_stack = 4\n"), TRAIN,
+         ("recorded with frame stack 3 but this run uses 4", "set env.frame_stack = 3 or record demos")),
+    Case("unknown-env", nothing, swap(TRAIN, env="InvertedPendulum-v9"),
+         ("unknown env id 'InvertedPendulum-v9'", "registered MuJoCo env ids", "InvertedPendulum-v5")),
+    Case("config-unknown-key", config_file("[ppo]\n", "[ppo]\nlearning_rat = 0.1\n"), TRAIN,
+         ("unknown config key 'ppo.learning_rat'", "valid keys here", "ppo.learning_rate")),
+    Case("config-ill-typed", config_file("epochs = 1\n[observer]", 'epochs = "two"\n[observer]'), TRAIN,
+         ("config key 'ppo.epochs' must be an integer", "got str 'two'")),
+    Case("config-not-toml", config_file("seed = 3", "seed = = 3"), TRAIN, ("bad.toml is not valid TOML",)),
+    Case("checkpoint-truncated", truncated_checkpoint, RESUME,
+         ("checkpoint.pt is corrupt or truncated", "resume from an earlier checkpoint or start a new run")),
+    Case("checkpoint-foreign", foreign_checkpoint, RESUME,
+         ("checkpoint.pt is not a file of the expected kind", "resume from an earlier checkpoint or start a new run")),
+    Case("resume-not-a-run", not_a_run, RESUME, ("not a run folder", "drop --resume to start a new run")),
+    Case("resume-other-algo", run_folder, RESUME + ("--algo", "vgaifo-so"),
+         ("that run is algo gaifo, not vgaifo-so", "drop --algo or start a new run")),
+    Case("resume-other-env", run_folder, RESUME + ("--env", "InvertedDoublePendulum-v5"),
+         ("that run is env InvertedPendulum-v5, not InvertedDoublePendulum-v5", "drop --env")),
+    Case("resume-other-engine", run_folder, ("train", "--resume", "{run}"),
+         ("ran on the serial engine", "resume it with --serial")),
+    Case("redis-unreachable", unreachable_redis, RAY_TRAIN + ("--replay", "{url}"),
+         ("cannot reach Redis at 127.0.0.1:", "check that the server is running")),
+    Case("redis-wrong-password", wrong_password, RAY_TRAIN + ("--replay", "{url}"),
+         ("refused the credentials", "redis://:PASSWORD@host:port/db")),
+    Case("redis-full", full_redis, RAY_TRAIN + ("--replay", "{url}"),
+         ("MiB free under its maxmemory", "raise the server's maxmemory or lower the replay capacity")),
+    Case("port-above-65535", nothing, swap(TRAIN, metrics_port="70000"),
+         ("--metrics-port 70000 is not a TCP port", "use 1 to 65535, or 0 to pick a free one")),
+    Case("port-negative", nothing, swap(TRAIN, metrics_port="-1"), ("--metrics-port -1 is not a TCP port",)),
+    Case("port-in-use", port_in_use, swap(TRAIN, metrics_port="{port}"),
+         ("cannot serve metrics on 127.0.0.1:", "choose another --metrics-port")),
+]
+
+
+def snapshot(*roots: Path) -> dict[str, tuple[int, int]]:
+    """Every file and folder under the roots: path -> (size, mtime in ns)."""
+    out = {}
+    for root in roots:
+        for dirpath, dirnames, filenames in os.walk(root):
+            for name in dirnames + filenames:
+                path = Path(dirpath, name)
+                st = path.lstat()
+                out[str(path)] = (st.st_size if name in filenames else 0, st.st_mtime_ns)
+    return out
+
+
+def check_refusal(case: Case, proc: subprocess.CompletedProcess, argv: list[str], out: Path,
+                  before: dict, after: dict) -> str | None:
+    """What is wrong with how the command refused the case's input, or None."""
+    shown = f"argv: {argv}\nstderr:\n{proc.stderr[-2000:]}"
+    lines = proc.stderr.strip().splitlines()
+    last = lines[-1] if lines else ""
+    problems = [
+        (proc.returncode == 2, f"exit status {proc.returncode}, not 2"),
+        ("Traceback" not in proc.stderr, "a traceback"),
+        (last.startswith("vgaifoso: error: "), "the last stderr line is not `vgaifoso: error: ...`"),
+        *((fragment in last, f"{fragment!r} not in the error line") for fragment in case.expect),
+        (proc.stdout == "", "output on stdout (a summary of a run that did not happen?)"),
+        (not out.exists(), f"{out} was created"),
+        (after == before, f"files changed: {sorted(set(after.items()) ^ set(before.items()))[:4]}"),
+    ]
+    wrong = [why for ok, why in problems if not ok]
+    return f"{case.name}: {'; '.join(wrong)}\n{shown}" if wrong else None
+
+
+def test_bad_input_is_refused_with_one_clear_line(tmp_path, ip_demos, tiny_run, private_cache, request):
+    """Every case of CASES: the real command refuses it cleanly. The commands run a few at a time
+    (each spends seconds importing torch); preparing and checking stay in this thread."""
+    benches, argvs, skipped = {}, {}, []
+    shared = (private_cache, ip_demos.parent, tiny_run)  # read by the cases, written by none
+    try:
+        for case in CASES:
+            folder = tmp_path / case.name
+            folder.mkdir()
+            (folder / "c.toml").write_text(TINY_CONFIG)
+            bench = benches[case.name] = Bench(folder, ip_demos, tiny_run, request)
+            values = {"tmp": str(folder), "demos": str(ip_demos), "config": str(folder / "c.toml"),
+                      "out": str(folder / "out")}
+            try:
+                values.update(case.prepare(bench))
+            except pytest.skip.Exception as why:  # no redis-server here: the other cases still run
+                skipped.append(f"{case.name} ({why})")
+                continue
+            argvs[case.name] = [arg.format(**values) for arg in case.argv]
+        before = {name: snapshot(tmp_path / name, *shared) for name in argvs}
+        with ThreadPoolExecutor(max_workers=6) as pool:
+            procs = dict(zip(argvs, pool.map(lambda argv: vgaifoso(*argv), argvs.values())))
+        for bench in benches.values():
+            for check in bench.checks:
+                check()
+    finally:
+        for bench in benches.values():
+            for cleanup in bench.cleanups:
+                cleanup()
+    failures = [check_refusal(case, procs[case.name], argvs[case.name], tmp_path / case.name / "out",
+                              before[case.name], snapshot(tmp_path / case.name, *shared))
+                for case in CASES if case.name in argvs]
+    failures = [f for f in failures if f]
+    assert not failures, f"{len(failures)} of {len(argvs)} cases:\n\n" + "\n\n".join(failures)
+    if skipped:
+        pytest.skip(f"{len(argvs)} cases passed; not run: {', '.join(skipped)}")
+
+
+def test_corrupt_records_in_redis_are_skipped_and_counted_and_the_iteration_goes_on(redis_server, ip_demos):
+    """Garbage bytes and a newer schema under a record's key: the learners skip them (never raise), an
+    iteration still scores every transition, and the counter the exporter serves adds up the skips of
+    both learners' store clients (in Ray each learner actor opens the store itself)."""
+    from services.coordinator import assemble
+    from services.learners import ObserverLearner, RewardLearner
+    from services.metrics import REPLAY_RECORDS_REJECTED_TOTAL, MetricsExporter
+    from services.replay import RedisStore
+    from services.rollout_worker import RolloutWorker
+    from vgaifoso_core.demos import StatesPurpose, load_demo_video, load_expert_states
+
+    cfg = tiny_config("vgaifo-so")
+    run_id = f"corrupt-{os.getpid()}"
+    stores = [RedisStore(redis_server.url, run_id, 10_000) for _ in range(3)]  # worker's, observer's, reward's
+    writer, observer_store, reward_store = stores
+    try:
+        worker = RolloutWorker(0, cfg, writer, run_id=run_id, seed=0)
+        older = worker.collect(64)
+        part = worker.collect(64)  # this iteration's batch; the older records are history the observer samples
+        # Corrupt a third of the history, but no record this iteration's stacks start from: an unreadable
+        # newest frame of the batch cannot be scored (the view refuses it), unlike one drawn as a sample.
+        needed = set(part.keys_t) | set(part.keys_t1)
+        history = sorted(set(older.keys_t1) - needed)[::3]
+        assert len(history) >= 40
+        with redis_server.client() as raw:
+            for i, (episode_id, t) in enumerate(history):
+                key = f"vgaifoso:{{{run_id}}}:rec:{episode_id}:{t}"
+                if i % 2:
+                    raw.set(key, b"\xc1garbage" + bytes(64))
+                else:
+                    table = msgpack.unpackb(raw.get(key))
+                    table["schema"] += 1  # a record of a newer writer
+                    raw.set(key, msgpack.packb(table, use_bin_type=True))
+        video = load_demo_video(ip_demos)
+        states = load_expert_states(ip_demos, video, StatesPurpose.OBSERVER_ANALYSIS)
+        observer = ObserverLearner(cfg, part.states.shape[2], video, states, lambda: observer_store, seed=1)
+        learner = RewardLearner(cfg, part.states.shape[2], video, None, lambda: reward_store, seed=0,
+                                observer_call=lambda method, *args: getattr(observer, method)(*args))
+        _, transitions = assemble([part])
+        rewards, metrics = learner.update_and_reward(transitions)
+        assert rewards.shape == (64 * cfg.env.num_envs,) and np.all(np.isfinite(rewards))
+        assert observer_store.rejected_count > 0  # the observer drew some and drew again
+        assert metrics["replay_rejected_records"] == observer_store.rejected_count + reward_store.rejected_count
+        assert "observer_replay_rejected_records" not in metrics  # folded into the one counter
+        exporter = MetricsExporter(run=run_id, algo=cfg.algo, env=cfg.env.id)
+        exporter.record_iteration(metrics)
+        served = exporter.registry.get_sample_value(REPLAY_RECORDS_REJECTED_TOTAL,
+                                                    {"run": run_id, "algo": cfg.algo, "env": cfg.env.id})
+        assert served == metrics["replay_rejected_records"] > 0
+        # still held, never half-read: each one reads as absent, and is counted once more
+        assert len(writer) == older.records_written + part.records_written
+        assert writer.get_records(history) == [None] * len(history) and writer.rejected_count == len(history)
+    finally:
+        writer.clear()
+        for store in stores:
+            store.close()
