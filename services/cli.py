@@ -29,6 +29,9 @@ def check_replay(spec: str, run_id: str, cfg) -> None:
 def cmd_train(args: argparse.Namespace) -> int:
     from .metrics import MetricsExporter
 
+    if args.serial and args.replay:
+        raise ValueError("--replay needs the Ray runtime: the --serial mode keeps its replay in the process; "
+                         "drop one of the two")
     if not 0 <= args.metrics_port <= 65535:
         raise ValueError(f"--metrics-port {args.metrics_port} is not a TCP port: "
                          "use 1 to 65535, or 0 to pick a free one")

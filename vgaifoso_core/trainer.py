@@ -341,7 +341,8 @@ def save_policy(path: Path, policy: Policy, cfg: TrainConfig, info: RunInfo, env
 
 def load_run_policy(run_dir: Path) -> tuple[Policy, TrainConfig, dict]:
     """The latest policy of a run folder, its config and the saved fields (env steps, normalization)."""
-    tree = load_checkpoint(Path(run_dir) / POLICY_FILE)
+    tree = load_checkpoint(Path(run_dir) / POLICY_FILE,
+                           require=("config", "state_dim", "action_dim", "network", "obs_rms", "version"))
     cfg = config_mod.from_dict(tree["config"])
     policy = Policy(int(tree["state_dim"]), int(tree["action_dim"]), cfg.ppo)
     policy.net.load_state_dict(tree["network"])

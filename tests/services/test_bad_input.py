@@ -166,6 +166,13 @@ def foreign_checkpoint(b: Bench) -> dict[str, str]:
     return {"run": str(run)}
 
 
+def foreign_policy(b: Bench) -> dict[str, str]:
+    """The training checkpoint where the policy file belongs: `vgaifoso eval` must refuse it."""
+    run = b.copy_run()
+    shutil.copyfile(run / "checkpoint.pt", run / "policy.pt")
+    return {"run": str(run)}
+
+
 def not_a_run(b: Bench) -> dict[str, str]:
     (b.tmp / "notes").mkdir()
     b.write("notes/readme.txt", "not a run\n")
@@ -270,6 +277,10 @@ CASES = [
     Case("port-negative", nothing, swap(TRAIN, metrics_port="-1"), ("--metrics-port -1 is not a TCP port",)),
     Case("port-in-use", port_in_use, swap(TRAIN, metrics_port="{port}"),
          ("cannot serve metrics on 127.0.0.1:", "choose another --metrics-port")),
+    Case("serial-with-redis", nothing, TRAIN + ("--replay", "redis://:pw@127.0.0.1:1/0"),
+         ("--replay needs the Ray runtime", "drop one of the two")),
+    Case("eval-foreign-policy", foreign_policy, ("eval", "{run}"),
+         ("is not a file of the expected kind", "start a new run")),
 ]
 
 
