@@ -414,16 +414,20 @@ def from_dict(table: dict[str, Any], base: TrainConfig | None = None) -> TrainCo
         raise ConfigError(str(exc)) from exc
 
 
-def load_toml(path: str | Path, base: TrainConfig | None = None) -> TrainConfig:
-    """Read a TOML config file; refuses unknown keys and wrong types."""
+def read_toml(path: str | Path, what: str = "config file", error: type[Exception] = ConfigError) -> dict:
+    """The table in a TOML file; `error` naming the file (as `what`) if it is missing or not TOML."""
     path = Path(path)
     try:
-        table = tomllib.loads(path.read_text())
+        return tomllib.loads(path.read_text())
     except FileNotFoundError:
-        raise ConfigError(f"config file {path} does not exist") from None
+        raise error(f"{what} {path} does not exist") from None
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-        raise ConfigError(f"config file {path} is not valid TOML: {exc}") from None
-    return from_dict(table, base)
+        raise error(f"{what} {path} is not valid TOML: {exc}") from None
+
+
+def load_toml(path: str | Path, base: TrainConfig | None = None) -> TrainConfig:
+    """Read a TOML config file; refuses unknown keys and wrong types."""
+    return from_dict(read_toml(path), base)
 
 
 def to_dict(cfg: Any) -> dict[str, Any]:

@@ -477,16 +477,25 @@ def plot_learning_curves(series: Sequence[Series], out: Path) -> str | None:
         _set_ylim(ax, ranges)
         if not drawn:
             ax.text(0.5, 0.5, "no evaluations yet", ha="center", va="center", transform=ax.transAxes)
-        ax.set_title(f"{env} ({k} demos)")
-        ax.set_xlabel("env steps")
-        ax.set_ylabel("average return (true reward)")
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=7, loc="best")
-    fig.suptitle("Learning curves: mean over seeds, band = 95% t-interval; controls dashed", fontsize=10)
+        _dress(ax, f"{env} ({k} demos)", "env steps", "average return (true reward)")
+    _save(fig, out, "Learning curves: mean over seeds, band = 95% t-interval; controls dashed")
+    return None
+
+
+def _dress(ax, title: str, xlabel: str, ylabel: str, grid_axis: str = "both") -> None:
+    """Title, axis labels, a light grid and a small legend: the same on every panel."""
+    ax.set_title(title)
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    ax.grid(axis=grid_axis, alpha=0.3)
+    ax.legend(fontsize=7, loc="best")
+
+
+def _save(fig, out: Path, title: str) -> None:
+    fig.suptitle(title, fontsize=10)
     fig.tight_layout()
     fig.savefig(out, dpi=110)
     plt.close(fig)
-    return None
 
 
 def plot_demo_count(rows: Sequence[TableRow], out: Path) -> str | None:
@@ -514,16 +523,9 @@ def plot_demo_count(rows: Sequence[TableRow], out: Path) -> str | None:
         ax.axhline(1.0, color="green", ls=":", lw=1.0)
         ax.axhline(0.0, color="black", lw=0.6)
         ax.set_xticks(range(len(counts)), [str(k) for k in counts])
-        ax.set_xlabel("demonstration trajectories")
-        ax.set_ylabel("final normalized return")
-        ax.set_title(env)
-        ax.grid(axis="y", alpha=0.3)
-        ax.legend(fontsize=7, loc="best")
-    fig.suptitle("Final normalized return vs demonstrations: mean over seeds, bars = 95% t-interval; controls hatched",
-                 fontsize=10)
-    fig.tight_layout()
-    fig.savefig(out, dpi=110)
-    plt.close(fig)
+        _dress(ax, env, "demonstration trajectories", "final normalized return", grid_axis="y")
+    _save(fig, out, "Final normalized return vs demonstrations: mean over seeds, bars = 95% t-interval; "
+                    "controls hatched")
     return None
 
 
@@ -543,16 +545,9 @@ def plot_observer(series: Sequence[Series], out: Path) -> str | None:
             curves = [c for c in (r.observer_curve() for r in s.runs) if c.x]
             ranges.append(_draw_band(ax, aggregate_curves(curves), _style(s), _label_n(s, len(curves))))
         _set_ylim(ax, ranges, log=True)
-        ax.set_title(f"{env} ({k} demos)")
-        ax.set_xlabel("observer update (iteration)")
-        ax.set_ylabel("mean L2 error on expert states")
         ax.set_yscale("log")
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=7, loc="best")
-    fig.suptitle("State observer on the expert's held-out states: mean over seeds, band = 95% t-interval", fontsize=10)
-    fig.tight_layout()
-    fig.savefig(out, dpi=110)
-    plt.close(fig)
+        _dress(ax, f"{env} ({k} demos)", "observer update (iteration)", "mean L2 error on expert states")
+    _save(fig, out, "State observer on the expert's held-out states: mean over seeds, band = 95% t-interval")
     return None
 
 

@@ -46,14 +46,13 @@ from __future__ import annotations
 import dataclasses
 import enum
 import json
-import tomllib
 from collections.abc import Mapping
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
 from . import config as config_mod
-from .config import ALGORITHMS, ConfigError, TrainConfig
+from .config import ALGORITHMS, ConfigError, TrainConfig, read_toml
 from .paths import safe_name
 
 SHIPPED_DEMO_EPISODES = 20  # what the default (shipped-expert) demo recording holds: vgaifoso_core.cli.DEFAULT_DEMO_EPISODES
@@ -164,12 +163,7 @@ def run_name(env: str, algo: str, num_demos: int, seed: int) -> str:
 def load_spec(path: str | Path, cwd: Path | None = None) -> SweepSpec:
     """Read and check a spec file; relative paths in it are resolved against `cwd` (default: the current one)."""
     path = Path(path)
-    try:
-        table = tomllib.loads(path.read_text())
-    except FileNotFoundError:
-        raise SpecError(f"sweep spec {path} does not exist") from None
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-        raise SpecError(f"sweep spec {path} is not valid TOML: {exc}") from None
+    table = read_toml(path, "sweep spec", SpecError)
     try:
         return parse_spec(table, cwd=cwd, source=path)
     except SpecError as exc:
@@ -301,7 +295,7 @@ def run_config(spec: SweepSpec, env: str, algo: str, num_demos: int, seed: int) 
         cfg = config_mod.load_toml(spec.config, cfg)
     env_file = spec.env_configs.get(env)
     if env_file is not None:
-        named = tomllib.loads(env_file.read_text()).get("env", {}).get("id")
+        named = config_mod.read_toml(env_file, f"config of env_configs.{env}", SpecError).get("env", {}).get("id")
         if named is not None and named != env:
             raise SpecError(f"key 'env_configs.{env}': {env_file} is a config for {named}, not {env}")
         cfg = config_mod.load_toml(env_file, cfg)
