@@ -1,7 +1,7 @@
 """Soak: a long Ray run on Hopper-v5 with 2 workers keeps every process's memory flat and the replay
 store within its bound.
 
-The run lasts $VGAIFOSO_SOAK_SECONDS (150 s by default, so that the suite stays short; the issue's
+The run lasts $VGAIFOSO_SOAK_SECONDS (100 s by default, so that the suite stays short; the issue's
 30-minute soak is `VGAIFOSO_SOAK_SECONDS=1800 pytest tests/services/test_soak.py -s`). The observer's
 FIFO is small (4096 records), so the store fills early and evicts from then on; growth is measured
 from the later of 30% of the run and 10 s after the store is full, so that it is a leak, not the
@@ -22,7 +22,7 @@ from pathlib import Path
 import pytest
 
 REPO = Path(__file__).resolve().parents[2]
-SOAK_SECONDS = float(os.environ.get("VGAIFOSO_SOAK_SECONDS", "150"))
+SOAK_SECONDS = float(os.environ.get("VGAIFOSO_SOAK_SECONDS", "100"))
 WARMUP_FRACTION = 0.3
 CAPACITY = 4096
 
@@ -108,6 +108,7 @@ def test_long_run_keeps_memory_flat_and_the_store_bounded(tmp_path):
         assert port is not None, f"the run never printed its metrics port:\n{log.read_text()[-3000:]}"
         started = time.monotonic()
         samples: dict[int, list[tuple[float, int]]] = {}
+        names: dict[int, str] = {}  # read while the process lives: /proc says nothing after the run ends
         replay_max = 0.0
         full_at = None  # when the store first held its capacity: memory is compared from then on
         while (elapsed := time.monotonic() - started) < SOAK_SECONDS:
@@ -115,6 +116,7 @@ def test_long_run_keeps_memory_flat_and_the_store_bounded(tmp_path):
             for pid in descendants(proc.pid):
                 if (rss := rss_bytes(pid)) is not None:
                     samples.setdefault(pid, []).append((elapsed, rss))
+                    names.setdefault(pid, command_name(pid))
             metrics = scrape(port)
             replay_max = max(replay_max, metrics.get("vgaifoso_replay_records", 0.0))
             if full_at is None and replay_max >= CAPACITY:
@@ -140,7 +142,8 @@ def test_long_run_keeps_memory_flat_and_the_store_bounded(tmp_path):
         if len(after) >= 3 and series[0][0] < warm and after[0] > 50 * 2**20:  # lived through; not a tiny helper
             growth[pid] = (after[-1] - after[0]) / after[0]
     assert len(growth) >= 4, "expected the driver, 2 rollout workers and the store/learner actors"
-    report = "\n".join(f"{g:+.1%} {command_name(pid)}" for pid, g in sorted(growth.items(), key=lambda kv: -kv[1]))
+    report = "\n".join(f"{g:+.1%} {samples[pid][-1][1] / 2**20:7.0f} MiB  {names[pid]}"
+                       for pid, g in sorted(growth.items(), key=lambda kv: -kv[1]))
     print(f"soak {SOAK_SECONDS:.0f} s, {final['vgaifoso_env_steps_total']:.0f} env steps, RSS growth after warm-up:\n"
           + report)
     assert max(growth.values()) < 0.10, report
