@@ -495,7 +495,7 @@ def _save(fig, out: Path, title: str) -> None:
     fig.suptitle(title, fontsize=10)
     fig.tight_layout()
     fig.savefig(out, dpi=110)
-    plt.close(fig)
+    _pyplot().close(fig)
 
 
 def plot_demo_count(rows: Sequence[TableRow], out: Path) -> str | None:
