@@ -38,7 +38,8 @@ def test_base_image_is_a_build_argument():
 
 
 def test_the_renderers_gl_libraries_are_installed():
-    makefile = set(makefile_variable("APT_PACKAGES").split()) - {"redis-server"}  # the tests' own Redis
+    # the tests' own Redis and Prometheus are not part of the image
+    makefile = set(makefile_variable("APT_PACKAGES").split()) - {"redis-server", "prometheus"}
     (apt,) = [run for run in instructions("RUN") if "apt-get install" in run]
     assert makefile <= set(apt.split()), makefile - set(apt.split())
     env = " ".join(instructions("ENV"))
