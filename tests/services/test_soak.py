@@ -1,11 +1,11 @@
 """Soak: a long Ray run on Hopper-v5 with 2 workers keeps every process's memory flat and the replay
 store within its bound.
 
-The run lasts $VGAIFOSO_SOAK_SECONDS (100 s by default, so that the suite stays short; the issue's
-30-minute soak is `VGAIFOSO_SOAK_SECONDS=1800 pytest tests/services/test_soak.py -s`). The observer's
-FIFO is small (4096 records), so the store fills early and evicts from then on; growth is measured
-from the later of 30% of the run and 10 s after the store is full, so that it is a leak, not the
-store filling up.
+The observer's FIFO is small (4096 records), so the store fills early and evicts from then on.
+Memory is measured for $VGAIFOSO_SOAK_SECONDS (60 s by default, so that the suite stays short; the
+issue's 30-minute soak is `VGAIFOSO_SOAK_SECONDS=1800 pytest tests/services/test_soak.py -s`) from
+SETTLE_SECONDS after the store first holds its capacity, however long filling it takes on a loaded
+machine: growth then is a leak, not the store filling up.
 """
 
 from __future__ import annotations
@@ -22,8 +22,9 @@ from pathlib import Path
 import pytest
 
 REPO = Path(__file__).resolve().parents[2]
-SOAK_SECONDS = float(os.environ.get("VGAIFOSO_SOAK_SECONDS", "100"))
-WARMUP_FRACTION = 0.3
+SOAK_SECONDS = float(os.environ.get("VGAIFOSO_SOAK_SECONDS", "60"))
+SETTLE_SECONDS = 10.0
+FILL_TIMEOUT_SECONDS = 900.0
 CAPACITY = 4096
 
 CONFIG = f"""
@@ -84,7 +85,7 @@ def scrape(port: int) -> dict[str, float]:
 
 
 @pytest.mark.slow
-@pytest.mark.timeout(SOAK_SECONDS + 600)  # the run, the demo recording and Ray's start and stop
+@pytest.mark.timeout(SOAK_SECONDS + FILL_TIMEOUT_SECONDS + 600)  # plus demos, Ray's start and stop
 def test_long_run_keeps_memory_flat_and_the_store_bounded(tmp_path):
     config = tmp_path / "soak.toml"
     config.write_text(CONFIG)
@@ -111,7 +112,9 @@ def test_long_run_keeps_memory_flat_and_the_store_bounded(tmp_path):
         names: dict[int, str] = {}  # read while the process lives: /proc says nothing after the run ends
         replay_max = 0.0
         full_at = None  # when the store first held its capacity: memory is compared from then on
-        while (elapsed := time.monotonic() - started) < SOAK_SECONDS:
+        while full_at is None or (elapsed - full_at) < SETTLE_SECONDS + SOAK_SECONDS:
+            elapsed = time.monotonic() - started
+            assert full_at is not None or elapsed < FILL_TIMEOUT_SECONDS, "the store never filled up"
             assert proc.poll() is None, f"the run ended early:\n{log.read_text()[-3000:]}"
             for pid in descendants(proc.pid):
                 if (rss := rss_bytes(pid)) is not None:
@@ -131,9 +134,7 @@ def test_long_run_keeps_memory_flat_and_the_store_bounded(tmp_path):
             os.killpg(proc.pid, signal.SIGKILL)
             proc.wait()
 
-    assert full_at is not None, "the store never filled up: the run was too short to test eviction"
-    warm = max(WARMUP_FRACTION * SOAK_SECONDS, full_at + 10)
-    assert SOAK_SECONDS - warm >= 30, "too little time after the warm-up to measure growth"
+    warm = full_at + SETTLE_SECONDS
     assert final["vgaifoso_iterations_total"] >= 3
     assert 0 < replay_max <= CAPACITY + 2 * 4  # the bound; a put may add one step's reset frames per env
     growth = {}
