@@ -358,11 +358,10 @@ def test_corrupt_records_in_redis_are_skipped_and_counted_and_the_iteration_goes
     iteration still scores every transition, and the counter the exporter serves adds up the skips of
     both learners' store clients (in Ray each learner actor opens the store itself)."""
     from services.coordinator import assemble
-    from services.learners import ObserverLearner, RewardLearner
     from services.metrics import REPLAY_RECORDS_REJECTED_TOTAL, MetricsExporter
     from services.replay import RedisStore
     from services.rollout_worker import RolloutWorker
-    from vgaifoso_core.demos import StatesPurpose, load_demo_video, load_expert_states
+    from test_rollout_worker import split_learners
 
     cfg = tiny_config("vgaifo-so")
     run_id = f"corrupt-{os.getpid()}"
@@ -386,11 +385,7 @@ def test_corrupt_records_in_redis_are_skipped_and_counted_and_the_iteration_goes
                     table = msgpack.unpackb(raw.get(key))
                     table["schema"] += 1  # a record of a newer writer
                     raw.set(key, msgpack.packb(table, use_bin_type=True))
-        video = load_demo_video(ip_demos)
-        states = load_expert_states(ip_demos, video, StatesPurpose.OBSERVER_ANALYSIS)
-        observer = ObserverLearner(cfg, part.states.shape[2], video, states, lambda: observer_store, seed=1)
-        learner = RewardLearner(cfg, part.states.shape[2], video, None, lambda: reward_store, seed=0,
-                                observer_call=lambda method, *args: getattr(observer, method)(*args))
+        _, learner = split_learners(cfg, part, ip_demos, observer_store, reward_store)
         _, transitions = assemble([part])
         rewards, metrics = learner.update_and_reward(transitions)
         assert rewards.shape == (64 * cfg.env.num_envs,) and np.all(np.isfinite(rewards))

@@ -84,18 +84,25 @@ def test_reward_learner_runs_the_core_models_on_the_store(algo, ip_demos):
         assert 0.0 <= metrics["discriminator_accuracy"] <= 1.0
 
 
-def test_discriminator_learner_with_a_separate_observer_learner(ip_demos):
-    """The split of the Ray runtime, in one process: the observer learner reads the store by record key."""
+def split_learners(cfg, part, ip_demos, observer_store, reward_store):
+    """The Ray runtime's split in one process: an observer learner on `observer_store` and the
+    discriminator learner on `reward_store`, calling it directly instead of through an actor.
+    Returns (observer learner, discriminator learner)."""
     from services.learners import ObserverLearner
 
+    video = load_demo_video(ip_demos)
+    states = load_expert_states(ip_demos, video, StatesPurpose.OBSERVER_ANALYSIS)
+    observer = ObserverLearner(cfg, part.states.shape[2], video, states, lambda: observer_store, seed=1)
+    return observer, RewardLearner(cfg, part.states.shape[2], video, None, lambda: reward_store, seed=0,
+                                   observer_call=lambda method, *args: getattr(observer, method)(*args))
+
+
+def test_discriminator_learner_with_a_separate_observer_learner(ip_demos):
+    """The split of the Ray runtime, in one process: the observer learner reads the store by record key."""
     cfg = tiny_config("vgaifo-so")
     store = EmbeddedStore(10_000, "t")
     part = RolloutWorker(0, cfg, store, run_id="t", seed=0).collect(64)
-    video = load_demo_video(ip_demos)
-    states = load_expert_states(ip_demos, video, StatesPurpose.OBSERVER_ANALYSIS)
-    observer = ObserverLearner(cfg, part.states.shape[2], video, states, lambda: store, seed=1)
-    learner = RewardLearner(cfg, part.states.shape[2], video, None, lambda: store, seed=0,
-                            observer_call=lambda method, *args: getattr(observer, method)(*args))
+    observer, learner = split_learners(cfg, part, ip_demos, store, store)
     _, transitions = assemble([part])
     rewards, metrics = learner.update_and_reward(transitions)
     assert rewards.shape == (128,) and np.all(rewards > 0)
