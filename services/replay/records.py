@@ -9,7 +9,6 @@ with `RecordError`, never half-decoded.
 
 from __future__ import annotations
 
-import math
 import operator
 from dataclasses import dataclass, fields
 from typing import Any
@@ -30,6 +29,7 @@ _ARRAY_DTYPES = {"state": np.dtype("<f8"), "frame": np.dtype("|u1"), "action": n
 """The one dtype each array field may have on the wire (the dtype whitelist)."""
 
 _ARRAY_NDIM = {"state": 1, "frame": 3, "action": 1}
+_WIRE_DTYPE = {name: (dtype.str, dtype.itemsize) for name, dtype in _ARRAY_DTYPES.items()}
 
 
 class RecordError(ValueError):
@@ -67,11 +67,10 @@ class StepRecord:
 
     def __post_init__(self) -> None:
         for name in ("run_id", "episode_id"):
-            text = getattr(self, name)
-            if not isinstance(text, str) or not 0 < len(text) <= MAX_ID_LENGTH:
-                raise ValueError(f"{name} must be a non-empty str of at most {MAX_ID_LENGTH} chars, got {text!r}")
+            if not isinstance(getattr(self, name), str):
+                raise ValueError(f"{name} must be a str, got {type(getattr(self, name)).__name__}")
         for name in ("worker_id", "seq", "t", "policy_version"):
-            object.__setattr__(self, name, _non_negative_int(name, getattr(self, name)))
+            object.__setattr__(self, name, _as_int(name, getattr(self, name)))
         for name in ("terminated", "truncated"):
             flag = getattr(self, name)
             if not isinstance(flag, (bool, np.bool_)):
@@ -83,25 +82,16 @@ class StepRecord:
                 if isinstance(number, (bool, np.bool_)) or not isinstance(number, (int, float, np.floating, np.integer)):
                     raise ValueError(f"{name} must be a float or None, got {type(number).__name__}")
                 object.__setattr__(self, name, float(number))
-
         frame = self.frame
         if not isinstance(frame, np.ndarray) or frame.dtype != np.uint8:
             # No silent cast: a float frame in [0, 1] would become all zeros.
             raise ValueError(f"frame must be a uint8 array, got {getattr(frame, 'dtype', type(frame).__name__)}")
-        if frame.ndim != 3 or frame.shape[2] != 3 or frame.shape[0] == 0 or frame.shape[1] == 0:
-            raise ValueError(f"frame must have shape [H, W, 3], got {frame.shape}")
         object.__setattr__(self, "frame", _frozen(frame, np.uint8))
-        state = _frozen(np.asarray(self.state), np.float64)
-        if state.ndim != 1 or state.size == 0:
-            raise ValueError(f"state must have shape [state_dim], got {state.shape}")
-        object.__setattr__(self, "state", state)
-        if (self.action is None) != (self.t == 0):
-            raise ValueError(f"action must be None exactly at t=0 (the reset frame); t={self.t}")
+        object.__setattr__(self, "state", _frozen(np.asarray(self.state), np.float64))
         if self.action is not None:
-            action = _frozen(np.asarray(self.action), np.float32)
-            if action.ndim != 1:
-                raise ValueError(f"action must have shape [action_dim], got {action.shape}")
-            object.__setattr__(self, "action", action)
+            object.__setattr__(self, "action", _frozen(np.asarray(self.action), np.float32))
+        if problem := _record_problem(self.__dict__):
+            raise ValueError(problem)
 
     def __repr__(self) -> str:
         action = None if self.action is None else self.action.shape
@@ -117,16 +107,34 @@ class StepRecord:
         return (self.episode_id, self.t)
 
 
-def _non_negative_int(name: str, value: Any) -> int:
+def _as_int(name: str, value: Any) -> int:
     if isinstance(value, (bool, np.bool_)):
         raise ValueError(f"{name} must be an int, got bool")
     try:
-        number = operator.index(value)
+        return operator.index(value)
     except TypeError:
         raise ValueError(f"{name} must be an int, got {type(value).__name__}") from None
-    if number < 0:
-        raise ValueError(f"{name} must be >= 0, got {number}")
-    return number
+
+
+def _record_problem(values: dict[str, Any]) -> str | None:
+    """What is wrong with a record's fields once their types are right, or None. One set of rules for
+    records built in memory and records decoded from the wire."""
+    for name in ("run_id", "episode_id"):
+        if not 0 < len(values[name]) <= MAX_ID_LENGTH:
+            return f"{name} must be a non-empty str of at most {MAX_ID_LENGTH} chars, got {values[name]!r}"
+    for name in ("worker_id", "seq", "t", "policy_version"):
+        if values[name] < 0:
+            return f"{name} must be >= 0, got {values[name]}"
+    frame, state, action = values["frame"], values["state"], values["action"]
+    if frame.ndim != 3 or frame.shape[2] != 3 or frame.shape[0] == 0 or frame.shape[1] == 0:
+        return f"frame must have shape [H, W, 3], got {frame.shape}"
+    if state.ndim != 1 or state.size == 0:
+        return f"state must have shape [state_dim], got {state.shape}"
+    if (action is None) != (values["t"] == 0):
+        return f"action must be None exactly at t=0 (the reset frame); t={values['t']}"
+    if action is not None and action.ndim != 1:
+        return f"action must have shape [action_dim], got {action.shape}"
+    return None
 
 
 def _frozen(array: np.ndarray, dtype: type) -> np.ndarray:
@@ -191,10 +199,13 @@ def decode_record(data: bytes, max_bytes: int = DEFAULT_MAX_RECORD_BYTES) -> Ste
     for name in _ARRAY_DTYPES:
         if values[name] is not None:
             values[name] = _unpack_array(name, values[name])
-    try:
-        return StepRecord(**values)
-    except ValueError as err:
-        raise RecordError(f"invalid record: {err}") from None
+    if problem := _record_problem(values):
+        raise RecordError(f"invalid record: {problem}")
+    # The wire types are exact and the arrays read-only views of the right dtype, which is everything
+    # __post_init__ would convert: build the record without converting again (decoding is the hot path).
+    rec = StepRecord.__new__(StepRecord)
+    rec.__dict__.update(values)
+    return rec
 
 
 def _check_wire_types(values: dict[str, Any]) -> None:
@@ -211,20 +222,26 @@ def _check_wire_types(values: dict[str, Any]) -> None:
             raise RecordError(f"field {name} has wire type {type(value).__name__}")
 
 
+def _bad_shape(name: str, shape: Any) -> RecordError:
+    return RecordError(f"array {name} has bad shape {shape!r} (want {_ARRAY_NDIM[name]} non-negative ints)")
+
+
 def _unpack_array(name: str, packed: list[Any]) -> np.ndarray:
     if len(packed) != 3:
         raise RecordError(f"array {name} must be [dtype, shape, bytes]")
     dtype_str, shape, raw = packed
-    expected = _ARRAY_DTYPES[name]
-    if dtype_str != expected.str:
-        raise RecordError(f"array {name} has dtype {dtype_str!r}, only {expected.str!r} is accepted")
-    if (
-        type(shape) is not list or len(shape) != _ARRAY_NDIM[name]
-        or not all(type(n) is int and n >= 0 for n in shape)
-    ):
-        raise RecordError(f"array {name} has bad shape {shape!r} (want {_ARRAY_NDIM[name]} non-negative ints)")
+    want_dtype, itemsize = _WIRE_DTYPE[name]
+    if dtype_str != want_dtype:
+        raise RecordError(f"array {name} has dtype {dtype_str!r}, only {want_dtype!r} is accepted")
+    if type(shape) is not list or len(shape) != _ARRAY_NDIM[name]:
+        raise _bad_shape(name, shape)
+    count = itemsize
+    for n in shape:
+        if type(n) is not int or n < 0:
+            raise _bad_shape(name, shape)
+        count *= n
     if type(raw) is not bytes:
         raise RecordError(f"array {name} data must be msgpack bin, got {type(raw).__name__}")
-    if math.prod(shape) * expected.itemsize != len(raw):
-        raise RecordError(f"array {name}: shape {shape} needs {math.prod(shape) * expected.itemsize} bytes, got {len(raw)}")
-    return np.frombuffer(raw, dtype=expected).reshape(shape)  # read-only view of immutable bytes
+    if count != len(raw):
+        raise RecordError(f"array {name}: shape {shape} needs {count} bytes, got {len(raw)}")
+    return np.frombuffer(raw, dtype=_ARRAY_DTYPES[name]).reshape(shape)  # read-only view of immutable bytes
