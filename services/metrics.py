@@ -28,6 +28,8 @@ from wsgiref.simple_server import WSGIServer
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
 from prometheus_client.exposition import start_wsgi_server
 
+from vgaifoso_core.trainer import discriminator_seconds
+
 # -- metric names ---------------------------------------------------------------------------------
 
 ENV_STEPS_TOTAL = "vgaifoso_env_steps_total"
@@ -267,9 +269,8 @@ class MetricsExporter:
             match = _WORKER_LAG_KEY.fullmatch(key)
             if match and math.isfinite(value):
                 self.set_worker_lag(match.group(1), int(value))
-        if "time_discriminator_s" not in values and "time_reward_model_update_s" in values:
-            # algorithms without an observer: the reward model's update is the discriminator's
-            values["time_discriminator_s"] = values["time_reward_model_update_s"]
+        if (seconds := discriminator_seconds(values)) is not None:
+            values["time_discriminator_s"] = seconds
         for key, phase in _PHASE_KEYS.items():
             seconds = values.get(key)
             if seconds is not None and math.isfinite(seconds) and seconds >= 0:

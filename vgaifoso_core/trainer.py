@@ -153,20 +153,25 @@ SKIPPED_KEYS = {learner: f"{prefix}_{SKIPPED}" for learner, prefix in
 """Per learner, the metrics key that says its update of the iteration was undone."""
 
 
+def discriminator_seconds(metrics: dict[str, float]) -> float | None:
+    """The discriminator's phase time: its own where an observer shares the reward model's update,
+    else (no observer) the whole update is the discriminator's."""
+    return metrics.get("time_discriminator_s", metrics.get("time_reward_model_update_s"))
+
+
 def learner_throughput(cfg: TrainConfig, metrics: dict[str, float]) -> dict[str, float]:
     """Samples per second each learner consumed this iteration, from its phase time: the observer's
     (stack, state) pairs, the discriminator's imitator plus expert inputs, PPO's samples over all epochs."""
     ocfg, dcfg, steps = cfg.observer, cfg.discriminator, cfg.batch_steps
     work = {
-        "observer": ("time_observer_train_s", ocfg.epochs * ocfg.minibatches_per_epoch * ocfg.batch_size),
-        "discriminator": ("time_discriminator_s" if "time_discriminator_s" in metrics else "time_reward_model_update_s",
+        "observer": (metrics.get("time_observer_train_s"), ocfg.epochs * ocfg.minibatches_per_epoch * ocfg.batch_size),
+        "discriminator": (discriminator_seconds(metrics),
                           dcfg.epochs * 2 * (steps // min(dcfg.batch_size, steps)) * min(dcfg.batch_size, steps)),
-        "policy": ("time_ppo_s", cfg.ppo.epochs * steps),
+        "policy": (metrics.get("time_ppo_s"), cfg.ppo.epochs * steps),
     }
     out = {}
-    for learner, (time_key, samples) in work.items():
-        seconds = metrics.get(time_key, 0.0)
-        if seconds > 0 and (learner != "policy" or "ppo_policy_loss" in metrics) and \
+    for learner, (seconds, samples) in work.items():
+        if seconds is not None and seconds > 0 and (learner != "policy" or "ppo_policy_loss" in metrics) and \
                 (learner != "discriminator" or "discriminator_loss" in metrics):
             out[f"{learner}_samples_per_s"] = samples / seconds
     return out
