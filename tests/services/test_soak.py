@@ -5,7 +5,10 @@ The observer's FIFO is small (4096 records), so the store fills early and evicts
 Memory is measured for $VGAIFOSO_SOAK_SECONDS (60 s by default, so that the suite stays short; the
 issue's 30-minute soak is `VGAIFOSO_SOAK_SECONDS=1800 pytest tests/services/test_soak.py -s`) from
 SETTLE_SECONDS after the store first holds its capacity, however long filling it takes on a loaded
-machine: growth then is a leak, not the store filling up.
+machine: growth then is a leak, not the store filling up. Memory is a process's private resident
+memory (see `resident_bytes`): the shared pages of Ray's object store that a process touches grow
+for a long time in every process that reads objects (seen here: 0 -> 120 MiB in 5 minutes while
+the private part stayed within 1%) and are the store's, bounded by its size.
 """
 
 from __future__ import annotations
@@ -63,12 +66,21 @@ def descendants(root: int) -> list[int]:
     return out
 
 
-def rss_bytes(pid: int) -> int | None:
+def resident_bytes(pid: int) -> tuple[int, int] | None:
+    """(private, shared) resident bytes: RssAnon + RssFile, and RssShmem.
+
+    RssShmem is the pages of Ray's object store (a shared-memory mapping) this process has touched:
+    it grows as objects are placed at fresh addresses of the store until the store has been gone
+    through, is counted in every process that reads objects, and is bounded by the store's size, so
+    it is not the process's own memory. Leaks show in the private part."""
     try:
-        match = re.search(r"^VmRSS:\s+(\d+) kB", Path(f"/proc/{pid}/status").read_text(), re.M)
+        status = Path(f"/proc/{pid}/status").read_text()
     except OSError:
         return None
-    return int(match.group(1)) * 1024 if match else None
+    kb = {key: int(value) for key, value in re.findall(r"^(RssAnon|RssFile|RssShmem):\s+(\d+) kB", status, re.M)}
+    if len(kb) != 3:
+        return None
+    return (kb["RssAnon"] + kb["RssFile"]) * 1024, kb["RssShmem"] * 1024
 
 
 def command_name(pid: int) -> str:
@@ -108,8 +120,9 @@ def test_long_run_keeps_memory_flat_and_the_store_bounded(tmp_path):
             time.sleep(0.5)
         assert port is not None, f"the run never printed its metrics port:\n{log.read_text()[-3000:]}"
         started = time.monotonic()
-        samples: dict[int, list[tuple[float, int]]] = {}
-        names: dict[int, str] = {}  # read while the process lives: /proc says nothing after the run ends
+        samples: dict[int, list[tuple[float, int]]] = {}  # private resident bytes over time
+        shared: dict[int, int] = {}  # the latest shared (object store) resident bytes
+        names: dict[int, str] = {}  # the latest title: an actor renames its process once it is created
         replay_max = 0.0
         full_at = None  # when the store first held its capacity: memory is compared from then on
         while full_at is None or (elapsed - full_at) < SETTLE_SECONDS + SOAK_SECONDS:
@@ -117,9 +130,10 @@ def test_long_run_keeps_memory_flat_and_the_store_bounded(tmp_path):
             assert full_at is not None or elapsed < FILL_TIMEOUT_SECONDS, "the store never filled up"
             assert proc.poll() is None, f"the run ended early:\n{log.read_text()[-3000:]}"
             for pid in descendants(proc.pid):
-                if (rss := rss_bytes(pid)) is not None:
-                    samples.setdefault(pid, []).append((elapsed, rss))
-                    names.setdefault(pid, command_name(pid))
+                if (rss := resident_bytes(pid)) is not None:
+                    samples.setdefault(pid, []).append((elapsed, rss[0]))
+                    shared[pid] = rss[1]
+                    names[pid] = command_name(pid)
             metrics = scrape(port)
             replay_max = max(replay_max, metrics.get("vgaifoso_replay_records", 0.0))
             if full_at is None and replay_max >= CAPACITY:
@@ -143,8 +157,8 @@ def test_long_run_keeps_memory_flat_and_the_store_bounded(tmp_path):
         if len(after) >= 3 and series[0][0] < warm and after[0] > 50 * 2**20:  # lived through; not a tiny helper
             growth[pid] = (after[-1] - after[0]) / after[0]
     assert len(growth) >= 4, "expected the driver, 2 rollout workers and the store/learner actors"
-    report = "\n".join(f"{g:+.1%} {samples[pid][-1][1] / 2**20:7.0f} MiB  {names[pid]}"
-                       for pid, g in sorted(growth.items(), key=lambda kv: -kv[1]))
-    print(f"soak {SOAK_SECONDS:.0f} s, {final['vgaifoso_env_steps_total']:.0f} env steps, RSS growth after warm-up:\n"
-          + report)
+    report = "\n".join(f"{g:+.1%} {samples[pid][-1][1] / 2**20:7.0f} MiB private {shared[pid] / 2**20:6.0f} MiB shared  "
+                       f"{names[pid]}" for pid, g in sorted(growth.items(), key=lambda kv: -kv[1]))
+    print(f"soak {SOAK_SECONDS:.0f} s, {final['vgaifoso_env_steps_total']:.0f} env steps, private resident memory "
+          "growth after warm-up (shared: Ray's object store pages the process has touched):\n" + report)
     assert max(growth.values()) < 0.10, report
