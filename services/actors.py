@@ -182,8 +182,8 @@ class PolicyLearnerActor:
     def weights(self):
         return self.role.weights()
 
-    def update(self, batch, rewards, progress: float):
-        return self.role.update(batch, rewards, progress)
+    def update(self, batch, rewards, progress: float, absorbing_reward: float | None = None):
+        return self.role.update(batch, rewards, progress, absorbing_reward)
 
     def state_dict(self):
         return self.role.state_dict()

@@ -20,7 +20,7 @@ import torch
 
 from vgaifoso_core.config import TrainConfig
 from vgaifoso_core.demos import DemoVideo, ExpertStates
-from vgaifoso_core.imitation import OBSERVER_ALGOS
+from vgaifoso_core.imitation import ABSORBING_REWARD_KEY, OBSERVER_ALGOS
 from vgaifoso_core.ppo import Policy, PPOBatch
 from vgaifoso_core.seeding import RoleSeeds
 from vgaifoso_core.trainer import rollout_metrics
@@ -180,8 +180,8 @@ class RayEngine:
         rewards = rewards.reshape(batch.states.shape[0], batch.states.shape[1])
         t2 = time.perf_counter()
         if iteration >= cfg.discriminator.warmup_iterations:
-            ppo_metrics, self.weights = ray.get(
-                self.policy_learner.update.remote(batch, rewards, iteration / cfg.num_iterations))
+            ppo_metrics, self.weights = ray.get(self.policy_learner.update.remote(
+                batch, rewards, iteration / cfg.num_iterations, metrics.get(ABSORBING_REWARD_KEY)))
             self.acting.load_weights(self.weights)
             metrics.update({f"ppo_{k}": v for k, v in ppo_metrics.items()})
         t3 = time.perf_counter()
@@ -238,5 +238,5 @@ def assemble(parts: list[WorkerBatch]) -> tuple[PPOBatch, TransitionBatch]:
                 keys_t1 += p.keys_t1[t * k_n:(t + 1) * k_n]
     transitions = TransitionBatch(
         states=batch.states.reshape(steps * n, -1), next_states=batch.next_states.reshape(steps * n, -1),
-        time_index=cat("time_index").reshape(-1), keys_t=keys_t, keys_t1=keys_t1)
+        time_index=cat("time_index").reshape(-1), terminated=batch.terminated.reshape(-1), keys_t=keys_t, keys_t1=keys_t1)
     return batch, transitions

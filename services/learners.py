@@ -37,6 +37,7 @@ class TransitionBatch:
     states: np.ndarray
     next_states: np.ndarray
     time_index: np.ndarray
+    terminated: np.ndarray
     keys_t: list[Key] | None
     keys_t1: list[Key] | None
 
@@ -124,7 +125,8 @@ class RewardLearner:
         if self.view is not None:
             self.view.reset()
             frame_t, frame_t1 = self.view.register(batch.keys_t), self.view.register(batch.keys_t1)
-        transitions = ImitatorTransitions(batch.states, batch.next_states, frame_t, frame_t1, batch.time_index)
+        transitions = ImitatorTransitions(batch.states, batch.next_states, frame_t, frame_t1, batch.time_index,
+                                          batch.terminated)
         metrics = dict(self.model.update(transitions, self.rng, self.generator))
         rewards = np.asarray(self.model.rewards(transitions), dtype=np.float64)
         if self.view is not None:
@@ -156,8 +158,9 @@ class PolicyLearner:
     def weights(self) -> PolicyWeights:
         return self.learner.policy.weights()
 
-    def update(self, batch: PPOBatch, rewards: np.ndarray, progress: float) -> tuple[dict[str, float], PolicyWeights]:
-        metrics = self.learner.update(batch, rewards, progress, self.generator)
+    def update(self, batch: PPOBatch, rewards: np.ndarray, progress: float,
+               absorbing_reward: float | None = None) -> tuple[dict[str, float], PolicyWeights]:
+        metrics = self.learner.update(batch, rewards, progress, self.generator, absorbing_reward)
         return metrics, self.weights()
 
     def state_dict(self) -> dict:

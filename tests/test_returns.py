@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from vgaifoso_core.returns import discounted_returns, gae, normalized_return
+from vgaifoso_core.returns import absorbing_value, discounted_returns, gae, normalized_return
 
 
 def test_gae_single_env_by_hand():
@@ -63,3 +63,17 @@ def test_normalized_return():
     assert normalized_return(502.5, 5.0, 1000.0) == pytest.approx(0.5)
     with pytest.raises(ValueError, match="undefined"):
         normalized_return(1.0, 3.0, 3.0)
+
+
+def test_gae_terminal_steps_bootstrap_from_the_absorbing_value_by_hand():
+    r = np.array([[1.0], [1.0]])
+    v = np.array([[0.0], [0.0]])
+    nv = np.array([[5.0], [7.0]])  # nv[0] is the terminal state's value: replaced by the absorbing value
+    term = np.array([[True], [False]])
+    v_abs = absorbing_value(0.25, 0.5)  # 0.25 / (1 - 0.5) = 0.5
+    assert v_abs == 0.5
+    adv, _ = gae(r, v, nv, term, term, 0.5, 1.0, terminal_value=v_abs)
+    # t=0: 1 + 0.5 * 0.5 = 1.25, still no recursion from t=1; t=1: 1 + 0.5*7 = 4.5
+    np.testing.assert_allclose(adv[:, 0], [1.25, 4.5])
+    same, _ = gae(r, v, nv, term, term, 0.5, 1.0, terminal_value=0.0)
+    np.testing.assert_allclose(same, gae(r, v, nv, term, term, 0.5, 1.0)[0])

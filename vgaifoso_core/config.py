@@ -146,6 +146,11 @@ class DiscriminatorConfig:
     imitator_true_states: bool = False
     # Iterations at the start that train D without updating the policy.
     warmup_iterations: int = 0
+    # Discriminator-Actor-Critic's absorbing state for terminal transitions (state D only: GAIfO,
+    # VGAIfO-SO): a terminal transition leads to an absorbing state that loops on itself, D learns its
+    # reward like any other, and PPO bootstraps terminal steps from r_absorbing / (1 - gamma) instead
+    # of 0, so that what termination is worth is learned, not fixed at 0.
+    absorbing_state: bool = False
 
 
 @dataclass(frozen=True)

@@ -63,6 +63,11 @@ def _suggestions(env_id: str) -> str:
     return f"registered MuJoCo env ids: {', '.join(known)}"
 
 
+def env_time_limit(env_id: str) -> int | None:
+    """The registered time limit (steps per episode) of an env id, None if it has none."""
+    return gym.spec(env_id).max_episode_steps
+
+
 def make_env(env_cfg: EnvConfig, seed: int | None = None, *, for_evaluation: bool = False) -> gym.Env:
     """The Gymnasium env of `env_cfg`, without Gymnasium's renderer (we render ourselves).
 

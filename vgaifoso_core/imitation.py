@@ -20,6 +20,7 @@ from .config import TrainConfig
 from .demos import DemoVideo, ExpertStates
 from .divergence import undo_on_divergence
 from .discriminator import Discriminator
+from .envs import env_time_limit
 from .frames import stack_indices, stacks_to_channels
 from .observer import StateObserver, mean_l2_error
 from .replay import PairedReplay
@@ -39,13 +40,61 @@ class ImitatorTransitions:
     frame_t: np.ndarray | None  # [M] global replay index of the frame showing s_t (visual algos)
     frame_t1: np.ndarray | None  # [M] ... showing s_{t+1}
     time_index: np.ndarray  # [M] steps into the episode at s_{t+1}
+    terminated: np.ndarray  # [M] bool: s_{t+1} ended the episode by the task's rule (not the time limit)
 
     def __len__(self) -> int:
         return len(self.states)
 
 
+ABSORBING_REWARD_KEY = "discriminator_absorbing_reward"
+"""Metrics key of the absorbing state's reward (option discriminator.absorbing_state); the trainer
+hands it to PPO, which bootstraps terminal steps from it."""
+
+
 def _concat(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.concatenate([a, b], axis=1)
+
+
+class TransitionInputs:
+    """A state discriminator's inputs (s_t, s_t+1), with or without DAC's absorbing state.
+
+    With it, every state gets one more coordinate, 0 for real states, and the absorbing state is all
+    zeros but that 1: a terminal transition's next state is replaced by the absorbing state, and D
+    also trains on one absorbing -> absorbing row per terminal transition, on each side.
+    """
+
+    def __init__(self, state_dim: int, absorbing: bool):
+        self.absorbing = absorbing
+        self.input_dim = state_dim + 1 if absorbing else state_dim
+        self.absorbing_state = np.zeros(self.input_dim)
+        if absorbing:
+            self.absorbing_state[-1] = 1.0
+
+    def rows(self, s_t: np.ndarray, s_t1: np.ndarray, terminated: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(one row per transition, to reward; the rows to train D on: those plus absorbing loops)."""
+        if not self.absorbing:
+            rows = _concat(s_t, s_t1)
+            return rows, rows
+        real = lambda s: np.concatenate([s, np.zeros((len(s), 1))], axis=1)  # noqa: E731
+        ended = np.asarray(terminated, dtype=bool)
+        nxt = np.where(ended[:, None], self.absorbing_state, real(s_t1))
+        rows = _concat(real(s_t), nxt)
+        return rows, np.concatenate([rows, np.repeat(self.absorbing_pair(), int(ended.sum()), axis=0)])
+
+    def absorbing_pair(self) -> np.ndarray:
+        """[1, 2 * input_dim]: the absorbing state's transition to itself."""
+        return _concat(self.absorbing_state[None], self.absorbing_state[None])
+
+
+def terminal_demo_transitions(demo_lengths: np.ndarray, time_limit: int | None) -> np.ndarray:
+    """[num transitions] bool: the last transition of each demo episode that ended before the time
+    limit, i.e. by the task's rule (demo_lengths count frames, one more than steps)."""
+    lengths = np.asarray(demo_lengths, dtype=np.int64)
+    ended = np.zeros(int((lengths - 1).sum()), dtype=bool)
+    last = np.cumsum(lengths - 1) - 1
+    terminated = (lengths - 1 < time_limit) if time_limit is not None else np.zeros(len(lengths), dtype=bool)
+    ended[last[terminated & (lengths > 1)]] = True
+    return ended
 
 
 class RewardModel:
@@ -77,17 +126,21 @@ class ConstantReward(RewardModel):
 class GAIfOReward(RewardModel):
     """D over true state transitions on both sides: the expert's states are privileged here."""
 
-    def __init__(self, cfg: TrainConfig, expert_states: ExpertStates, demo_lengths: tuple[int, ...], device: torch.device):
-        self.discriminator = Discriminator.over_states(expert_states.state_dim, cfg.discriminator, device)
+    def __init__(self, cfg: TrainConfig, expert_states: ExpertStates, demo_lengths: tuple[int, ...], device: torch.device,
+                 time_limit: int | None = None):
+        self.inputs = TransitionInputs(expert_states.state_dim, cfg.discriminator.absorbing_state)
+        self.discriminator = Discriminator.over_states(self.inputs.input_dim, cfg.discriminator, device)
         t, t1 = _episode_transitions(np.asarray(demo_lengths))
-        self.expert_inputs = _concat(expert_states.states[t], expert_states.states[t1])
+        _, self.expert_inputs = self.inputs.rows(expert_states.states[t], expert_states.states[t1],
+                                                 terminal_demo_transitions(np.asarray(demo_lengths), time_limit))
 
     def update(self, batch, rng, generator):
-        imitator = _concat(batch.states, batch.next_states)
-        return {f"discriminator_{k}": v for k, v in self.discriminator.update(imitator, self.expert_inputs, rng, generator).items()}
+        _, imitator = self.inputs.rows(batch.states, batch.next_states, batch.terminated)
+        metrics = {f"discriminator_{k}": v for k, v in self.discriminator.update(imitator, self.expert_inputs, rng, generator).items()}
+        return _with_absorbing_reward(metrics, self.inputs, self.discriminator)
 
     def rewards(self, batch):
-        return self.discriminator.rewards(_concat(batch.states, batch.next_states))
+        return self.discriminator.rewards(self.inputs.rows(batch.states, batch.next_states, batch.terminated)[0])
 
     def state_dict(self):
         return {"discriminator": self.discriminator.state_dict()}
@@ -168,12 +221,14 @@ class VGAIfOSOReward(RewardModel):
     needs_frames = True
 
     def __init__(self, cfg: TrainConfig, state_dim: int, demo: DemoVideo, observer: ObserverRole, device: torch.device,
-                 train_discriminator: bool = True):
+                 train_discriminator: bool = True, time_limit: int | None = None):
         self.cfg = cfg
         self.observer = observer
         self.train_discriminator = train_discriminator
-        self.discriminator = Discriminator.over_states(state_dim, cfg.discriminator, device)
+        self.inputs = TransitionInputs(state_dim, cfg.discriminator.absorbing_state)
+        self.discriminator = Discriminator.over_states(self.inputs.input_dim, cfg.discriminator, device)
         self.expert_t, self.expert_t1 = demo.transitions()
+        self.expert_terminal = terminal_demo_transitions(np.asarray(demo.episode_lengths), time_limit)
         self._imitator_inputs: np.ndarray | None = None
 
     def update(self, batch, rng, generator):
@@ -184,16 +239,18 @@ class VGAIfOSOReward(RewardModel):
         s_hat = self.observer.predict_replay(np.stack([batch.frame_t, batch.frame_t1]))
         metrics["observer_l2_error_imitator"] = mean_l2_error(s_hat[1], batch.next_states)
         if self.cfg.discriminator.imitator_true_states:
-            self._imitator_inputs = _concat(batch.states, batch.next_states)
+            imitator_t, imitator_t1 = batch.states, batch.next_states
         else:
-            self._imitator_inputs = _concat(s_hat[0], s_hat[1])
+            imitator_t, imitator_t1 = s_hat[0], s_hat[1]
+        self._imitator_inputs, imitator_train = self.inputs.rows(imitator_t, imitator_t1, batch.terminated)
         pick = rng.integers(0, len(self.expert_t), size=self.cfg.observer.expert_transitions_per_iteration)
         expert_hat = self.observer.predict_demo(np.stack([self.expert_t[pick], self.expert_t1[pick]]))
-        expert_inputs = _concat(expert_hat[0], expert_hat[1])
+        _, expert_inputs = self.inputs.rows(expert_hat[0], expert_hat[1], self.expert_terminal[pick])
         t2 = time.perf_counter()
         if self.train_discriminator:
-            d_metrics = self.discriminator.update(self._imitator_inputs, expert_inputs, rng, generator)
+            d_metrics = self.discriminator.update(imitator_train, expert_inputs, rng, generator)
             metrics.update({f"discriminator_{k}": v for k, v in d_metrics.items()})
+        _with_absorbing_reward(metrics, self.inputs, self.discriminator)
         t3 = time.perf_counter()
         metrics.update(self.observer.analysis())
         metrics.update({"time_observer_train_s": t1 - t0, "time_observer_inference_s": t2 - t1,
@@ -271,6 +328,13 @@ class TCNReward(RewardModel):
         self.embedder.load_state_dict(state["embedder"])
 
 
+def _with_absorbing_reward(metrics: dict[str, float], inputs: TransitionInputs, discriminator: Discriminator) -> dict[str, float]:
+    """The metrics, plus the absorbing state's reward when the option is on (PPO reads it from there)."""
+    if inputs.absorbing:
+        metrics[ABSORBING_REWARD_KEY] = float(discriminator.rewards(inputs.absorbing_pair())[0])
+    return metrics
+
+
 def _episode_transitions(lengths: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(t, t+1) global indices of every transition inside episodes of the given frame counts."""
     starts = np.concatenate([[0], np.cumsum(lengths)[:-1]])
@@ -283,17 +347,22 @@ def make_reward_model(cfg: TrainConfig, state_dim: int, demo: DemoVideo, replay:
                       observer: ObserverRole | None = None) -> RewardModel:
     """The reward model of `cfg.algo`. `expert_states` feeds GAIfO's D, and the observer analysis only.
     `observer` replaces the in-process observer (the distributed runtime passes a remote one)."""
+    time_limit = env_time_limit(cfg.env.id) if cfg.discriminator.absorbing_state else None
+    if cfg.discriminator.absorbing_state and cfg.algo not in ("gaifo", *OBSERVER_ALGOS):
+        raise ValueError(f"discriminator.absorbing_state needs a discriminator over states (gaifo, vgaifo-so), "
+                         f"not {cfg.algo}; turn it off for this algorithm")
     if cfg.algo == "control-constant":
         return ConstantReward()
     if cfg.algo == "gaifo":
         if expert_states is None:
             raise ValueError("gaifo needs the expert's true states file beside the demos (it is the privileged baseline)")
-        return GAIfOReward(cfg, expert_states, demo.episode_lengths, device)
+        return GAIfOReward(cfg, expert_states, demo.episode_lengths, device, time_limit)
     assert replay is not None, f"{cfg.algo} renders frames: pass the replay"
     if cfg.algo in OBSERVER_ALGOS:
         if observer is None:
             observer = ObserverRole(cfg, state_dim, demo, replay, device, expert_states, RoleSeeds.of(cfg.seed).observer)
-        return VGAIfOSOReward(cfg, state_dim, demo, observer, device, train_discriminator=cfg.algo == "vgaifo-so")
+        return VGAIfOSOReward(cfg, state_dim, demo, observer, device, train_discriminator=cfg.algo == "vgaifo-so",
+                              time_limit=time_limit)
     if cfg.algo == "vgaifo":
         return VGAIfOReward(cfg, demo, replay, device)
     if cfg.algo == "tcn":

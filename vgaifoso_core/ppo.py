@@ -17,7 +17,7 @@ from .losses import ppo_policy_loss, ppo_value_loss
 from .divergence import check_finite, undo_on_divergence
 from .networks import ActorCritic
 from .normalization import ReturnScaler, RunningMeanStd
-from .returns import gae
+from .returns import absorbing_value, gae
 
 
 @dataclass
@@ -111,12 +111,16 @@ class PPOLearner:
     def device(self) -> torch.device:
         return self.policy.device
 
-    def update(self, batch: PPOBatch, rewards: np.ndarray, progress: float, generator: torch.Generator | None = None) -> dict[str, float]:
+    def update(self, batch: PPOBatch, rewards: np.ndarray, progress: float, generator: torch.Generator | None = None,
+               absorbing_reward: float | None = None) -> dict[str, float]:
         """One PPO iteration on `batch` with imitation `rewards` [T, N]; progress in [0, 1] anneals the lr.
-        Undone whole (weights, optimizer, normalizers, version) if a loss or gradient is not finite."""
-        return undo_on_divergence(self, lambda: self._update(batch, rewards, progress, generator))
+        `absorbing_reward`: the reward of the absorbing state terminal steps lead to (None: termination
+        is worth 0). Undone whole (weights, optimizer, normalizers, version) if a loss or gradient is
+        not finite."""
+        return undo_on_divergence(self, lambda: self._update(batch, rewards, progress, generator, absorbing_reward))
 
-    def _update(self, batch: PPOBatch, rewards: np.ndarray, progress: float, generator: torch.Generator | None) -> dict[str, float]:
+    def _update(self, batch: PPOBatch, rewards: np.ndarray, progress: float, generator: torch.Generator | None,
+                absorbing_reward: float | None) -> dict[str, float]:
         cfg = self.cfg
         t_len, n_envs = rewards.shape
         if cfg.anneal_lr:
@@ -124,10 +128,15 @@ class PPOLearner:
                 group["lr"] = cfg.learning_rate * max(0.0, 1.0 - progress)
         ended = batch.episode_ended
         scaled = self.return_scaler.scale(rewards, ended) if cfg.normalize_rewards else np.asarray(rewards, np.float64)
+        terminal_value = 0.0
+        if absorbing_reward is not None:  # scaled like every other reward
+            std = self.return_scaler.rms.std if cfg.normalize_rewards else 1.0
+            terminal_value = absorbing_value(absorbing_reward / std, cfg.gamma)
         with torch.no_grad():
             next_values = self.policy.net.value(self.policy.normalize(batch.next_states.reshape(t_len * n_envs, -1)))
         next_values = next_values.cpu().numpy().reshape(t_len, n_envs)
-        advantages, targets = gae(scaled, batch.values, next_values, batch.terminated, ended, cfg.gamma, cfg.gae_lambda)
+        advantages, targets = gae(scaled, batch.values, next_values, batch.terminated, ended, cfg.gamma, cfg.gae_lambda,
+                                  terminal_value)
 
         dev = self.device
         flat = lambda a: torch.as_tensor(a.reshape(t_len * n_envs, *a.shape[2:]), dtype=torch.float32, device=dev)  # noqa: E731

@@ -106,7 +106,7 @@ class RolloutCollector:
         transitions = ImitatorTransitions(
             states=flat(states), next_states=flat(next_states),
             frame_t=flat(frame_t) if visual else None, frame_t1=flat(frame_t1) if visual else None,
-            time_index=flat(time_index),
+            time_index=flat(time_index), terminated=flat(terminated),
         )
         batch = PPOBatch(states, next_states, actions, log_probs, values, terminated, truncated)
         render_seconds = sum(env.render_seconds for env in self.envs) - render_before

@@ -25,7 +25,7 @@ from .demos import DemoVideo, ExpertStates
 from .envs import PairedEnv
 from .evaluation import random_return, run_episodes
 from .divergence import SKIPPED, TrainingDiverged
-from .imitation import OBSERVER_ALGOS, ObserverRole, make_reward_model
+from .imitation import ABSORBING_REWARD_KEY, OBSERVER_ALGOS, ObserverRole, make_reward_model
 from .ppo import Policy, PPOLearner
 from .replay import PairedReplay
 from .returns import normalized_return
@@ -108,7 +108,8 @@ class SerialEngine:
         t3 = time.perf_counter()
         if iteration >= cfg.discriminator.warmup_iterations:
             progress = iteration / cfg.num_iterations
-            ppo_metrics = self.learner.update(rollout.batch, rewards, progress, self.policy_generator)
+            ppo_metrics = self.learner.update(rollout.batch, rewards, progress, self.policy_generator,
+                                              metrics.get(ABSORBING_REWARD_KEY))
             metrics.update({f"ppo_{k}": v for k, v in ppo_metrics.items()})
             if self.acting is not self.learner.policy:
                 self.acting.load_weights(self.learner.policy.weights())

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import functools
+from dataclasses import replace
 import os
 import signal
 
@@ -15,6 +16,7 @@ from conftest import assert_same_tree, tiny_config  # noqa: E402
 from replay_fixtures import redis_launcher, redis_server  # noqa: E402, F401  (pytest fixtures)
 from services.coordinator import RayEngine, RuntimeOptions  # noqa: E402
 from vgaifoso_core.demos import StatesPurpose, load_demo_video, load_expert_states  # noqa: E402
+from vgaifoso_core.imitation import ABSORBING_REWARD_KEY  # noqa: E402
 from vgaifoso_core.trainer import ImitationTrainer  # noqa: E402
 
 
@@ -36,14 +38,18 @@ def trainer(algo, ip_demos, out, runtime=RuntimeOptions(workers=2, envs_per_work
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("algo", ["vgaifo-so", "gaifo"])
-def test_serial_and_one_ray_worker_give_the_same_first_iteration(algo, ip_demos, tmp_path, local_ray):
+@pytest.mark.parametrize("algo, absorbing", [("vgaifo-so", False), ("gaifo", False), ("gaifo", True)])
+def test_serial_and_one_ray_worker_give_the_same_first_iteration(algo, absorbing, ip_demos, tmp_path, local_ray):
     """Same seed, same numbers: the roles are the same code, seeded the same way, drawing in the same
-    order, and the store samples the records an in-process replay would."""
-    serial = trainer(algo, ip_demos, tmp_path / "serial", runtime=None)
-    on_ray = trainer(algo, ip_demos, tmp_path / "ray", runtime=RuntimeOptions(workers=1, envs_per_worker=2))
+    order, and the store samples the records an in-process replay would. With the absorbing state,
+    its reward also reaches the policy learner (the PPO losses depend on it)."""
+    changes = {"discriminator": replace(tiny_config(algo).discriminator, absorbing_state=True)} if absorbing else {}
+    serial = trainer(algo, ip_demos, tmp_path / "serial", runtime=None, **changes)
+    on_ray = trainer(algo, ip_demos, tmp_path / "ray", runtime=RuntimeOptions(workers=1, envs_per_worker=2), **changes)
     first = [t._iteration() for t in (serial, on_ray)]
     losses = [k for k in first[0] if k.endswith("_loss") or k.startswith(("discriminator_accuracy", "observer_l2"))]
+    if absorbing:
+        losses.append(ABSORBING_REWARD_KEY)
     assert {"discriminator_loss", "ppo_policy_loss", "ppo_value_loss"} <= set(losses)
     if algo == "vgaifo-so":
         assert {"observer_loss", "observer_l2_error_expert", "observer_l2_error_imitator"} <= set(losses)
