@@ -79,6 +79,9 @@ class RayEngine:
     def __init__(self, cfg: TrainConfig, demo: DemoVideo, expert_states: ExpertStates | None, device: torch.device,
                  runtime: RuntimeOptions, log=None):
         self.log = log or (lambda line: print(line, file=sys.stderr, flush=True))
+        if cfg.observer.joint_weight > 0:
+            raise ValueError("observer.joint_weight trains the observer and the discriminator in one process, "
+                             "and on Ray they are separate learner actors: run it with --serial")
         self.runtime = runtime
         self.started_ray = ensure_ray(runtime.address)
         self.run_id = runtime.run_id or uuid.uuid4().hex[:12]

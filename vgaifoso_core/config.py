@@ -126,6 +126,11 @@ class ObserverConfig:
     expert_transitions_per_iteration: int = 1024
     # Expert frames (from the privileged states file) used to measure the observer's L2 error.
     analysis_frames: int = 512
+    # End-to-end joint training (the paper's future work): after the observer's own minibatches, as
+    # many more steps minimize MSE + joint_weight x D's loss through the observer's predictions on
+    # both sides, training observer and D together. 0 keeps the paper's two stages. Serial mode only
+    # (observer and D must share a process); not with discriminator.absorbing_state.
+    joint_weight: float = 0.0
 
 
 @dataclass(frozen=True)

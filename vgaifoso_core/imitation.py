@@ -22,6 +22,7 @@ from .divergence import undo_on_divergence
 from .discriminator import Discriminator
 from .envs import env_time_limit
 from .frames import stack_indices, stacks_to_channels
+from .joint import joint_steps
 from .observer import StateObserver, mean_l2_error
 from .replay import PairedReplay
 from .seeding import RoleSeeds
@@ -188,6 +189,23 @@ class ObserverRole:
 
         return {f"observer_{k}": v for k, v in undo_on_divergence(self.observer, update).items()}
 
+    def train_jointly(self, discriminator: Discriminator, frame_t: np.ndarray, frame_t1: np.ndarray,
+                      next_states: np.ndarray, expert_t: np.ndarray, expert_t1: np.ndarray, seed: int) -> dict[str, float]:
+        """`observer.joint_weight`: as many combined observer + D steps as the observer's own, each on
+        imitator transitions of this iteration and random expert transitions (`joint.joint_steps`)."""
+        rng = np.random.default_rng(seed)
+        ocfg = self.cfg.observer
+
+        def minibatches():
+            for _ in range(ocfg.epochs * ocfg.minibatches_per_epoch):
+                i = rng.integers(0, len(frame_t), size=ocfg.batch_size)
+                e = rng.integers(0, len(expert_t), size=ocfg.batch_size)
+                yield (stacks_to_channels(self.replay.stacks(frame_t[i], self.stack)),
+                       stacks_to_channels(self.replay.stacks(frame_t1[i], self.stack)), next_states[i],
+                       stacks_to_channels(self.demo.stacks(expert_t[e])), stacks_to_channels(self.demo.stacks(expert_t1[e])))
+
+        return {f"joint_{k}": v for k, v in joint_steps(self.observer, discriminator, minibatches(), ocfg.joint_weight).items()}
+
     def predict_replay(self, indices: np.ndarray) -> np.ndarray:
         """s_hat for the imitator's frames at replay indices (any shape); each frame predicted once."""
         unique, inverse = np.unique(indices, return_inverse=True)
@@ -234,6 +252,9 @@ class VGAIfOSOReward(RewardModel):
     def update(self, batch, rng, generator):
         t0 = time.perf_counter()
         metrics = self.observer.train(batch.next_states, int(rng.integers(2**63)))
+        if self.cfg.observer.joint_weight > 0 and self.train_discriminator:
+            metrics.update(self.observer.train_jointly(self.discriminator, batch.frame_t, batch.frame_t1, batch.next_states,
+                                                       self.expert_t, self.expert_t1, int(rng.integers(2**63))))
         t1 = time.perf_counter()
         # The observer is frozen from here on: only predictions, no gradient steps, until next iteration.
         s_hat = self.observer.predict_replay(np.stack([batch.frame_t, batch.frame_t1]))
@@ -348,6 +369,11 @@ def make_reward_model(cfg: TrainConfig, state_dim: int, demo: DemoVideo, replay:
     """The reward model of `cfg.algo`. `expert_states` feeds GAIfO's D, and the observer analysis only.
     `observer` replaces the in-process observer (the distributed runtime passes a remote one)."""
     time_limit = env_time_limit(cfg.env.id) if cfg.discriminator.absorbing_state else None
+    if cfg.observer.joint_weight > 0 and cfg.discriminator.absorbing_state:
+        raise ValueError("observer.joint_weight and discriminator.absorbing_state cannot be combined; turn one off")
+    if cfg.observer.joint_weight > 0 and cfg.algo != "vgaifo-so":
+        raise ValueError(f"observer.joint_weight trains a state observer with its discriminator (vgaifo-so), "
+                         f"not {cfg.algo}; set it to 0 for this algorithm")
     if cfg.discriminator.absorbing_state and cfg.algo not in ("gaifo", *OBSERVER_ALGOS):
         raise ValueError(f"discriminator.absorbing_state needs a discriminator over states (gaifo, vgaifo-so), "
                          f"not {cfg.algo}; turn it off for this algorithm")
