@@ -227,12 +227,18 @@ class RedisStore(ReplayStore):
         One writer per worker id (a restarted worker continues the dead one's seq), so no other put
         can store this worker's seqs between the two round trips."""
         workers = sorted({rec.worker_id for rec in records})
+        names = [self._record_prefix + self._member(rec.key) for rec in records]
         pipe = self._client.pipeline(transaction=False)
         pipe.hget(self._keys[4], "signature")
         pipe.hmget(self._keys[1], [str(w) for w in workers])
-        for rec in records:
-            pipe.exists(self._record_prefix + self._member(rec.key))
-        held, latest, *exists = pipe.execute()
+        pipe.exists(*names)  # one count for the batch: 0 in the common case, the per-key check below is skipped
+        held, latest, held_count = pipe.execute()
+        exists = [False] * len(records)
+        if held_count:  # a retried put, or an id collision: which ones
+            pipe = self._client.pipeline(transaction=False)
+            for name in names:
+                pipe.exists(name)
+            exists = pipe.execute()
         if held is not None and held.decode() != sig:
             raise ValueError(f"store holds {held.decode()} records, batch has {sig}")
         last = {w: -1 if v is None else int(v) for w, v in zip(workers, latest)}
