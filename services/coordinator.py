@@ -51,12 +51,25 @@ class RuntimeOptions:
             raise ValueError("--workers and --envs-per-worker must be at least 1")
 
 
+LOCAL_RAY_SYSTEM_CONFIG = {"task_events_max_num_task_in_gcs": 1000}
+"""For a Ray this process starts: Ray's GCS keeps the events of the last 100,000 tasks by default,
+and an iteration makes about 45 actor calls, so over a 30-minute soak the GCS grew 35% (50 -> 68 MiB)
+and would go on for days; the last 1000 are plenty for `ray list tasks` on a training service. A
+cluster someone else started keeps its own settings (docs/deployment.md)."""
+
+
 def ensure_ray(address: str | None) -> bool:
     """Join or start Ray; returns whether this call started it (then `close` shuts it down)."""
     if ray.is_initialized():
         return False
-    ray.init(address=address, runtime_env=runtime_env(), include_dashboard=False,
-             log_to_driver=True, configure_logging=False)
+    options = dict(address=address, runtime_env=runtime_env(), include_dashboard=False, log_to_driver=True,
+                   configure_logging=False)
+    try:
+        ray.init(**options, _system_config=LOCAL_RAY_SYSTEM_CONFIG)
+    except ValueError as err:  # joining a running cluster (an address, $RAY_ADDRESS, or one found locally)
+        if "existing cluster" not in str(err):
+            raise
+        ray.init(**options)
     return True
 
 
