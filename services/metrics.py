@@ -87,7 +87,7 @@ LEARNERS = ("observer", "discriminator", "policy")
 """Values of the `learner` label."""
 SIDES = ("imitator", "expert", "both")
 """Values of the `side` label (`both` = the mean of the two sides' accuracies)."""
-LOSSES = ("observer_mse", "discriminator", "ppo_policy", "ppo_value")
+LOSSES = ("observer_mse", "discriminator", "ppo_policy", "ppo_value", "joint")
 """Values of the `loss` label."""
 PHASES = ("rollout", "render", "observer_train", "observer_inference", "discriminator", "ppo", "eval", "checkpoint")
 """Values of the `phase` label; `render` is a part of `rollout`, the others do not overlap."""
@@ -163,6 +163,7 @@ _GAUGES: dict[str, tuple[str, dict[str, str]]] = {
     "discriminator_loss": (LOSS, {"loss": "discriminator"}),
     "ppo_policy_loss": (LOSS, {"loss": "ppo_policy"}),
     "ppo_value_loss": (LOSS, {"loss": "ppo_value"}),
+    "joint_loss": (LOSS, {"loss": "joint"}),  # option observer.joint_weight: MSE + weight x D's loss
     "ppo_entropy": (PPO_ENTROPY, {}),
     "ppo_approx_kl": (PPO_APPROX_KL, {}),
     "ppo_clip_fraction": (PPO_CLIP_FRACTION, {}),

@@ -69,7 +69,8 @@ def test_names_follow_prometheus_conventions():
 
 def test_scrape_after_two_iterations(exporter):
     exporter.record_iteration(iteration_dict(env_steps=256, iteration=1))
-    exporter.record_iteration(iteration_dict(env_steps=768, iteration=2) | {"unknown_key": 3.0, "note": "text"})
+    exporter.record_iteration(iteration_dict(env_steps=768, iteration=2) | {"unknown_key": 3.0, "note": "text",
+                                                                           "joint_loss": 0.9})
     port = exporter.start_http()
     s = scrape(port)
     assert s[key(m.ENV_STEPS_TOTAL)] == 768  # first value whole, then the delta 512
@@ -80,6 +81,7 @@ def test_scrape_after_two_iterations(exporter):
     assert s[key(m.LOSS, loss="discriminator")] == 1.2
     assert s[key(m.LOSS, loss="ppo_policy")] == -0.01
     assert s[key(m.LOSS, loss="ppo_value")] == 0.3
+    assert s[key(m.LOSS, loss="joint")] == 0.9  # only runs with observer.joint_weight have it
     assert s[key(m.PPO_ENTROPY)] == 1.4
     assert s[key(m.PPO_APPROX_KL)] == 0.02
     assert s[key(m.PPO_CLIP_FRACTION)] == 0.1
@@ -104,6 +106,7 @@ def test_scrape_after_two_iterations(exporter):
     assert s[key(m.ENV_STEPS_TOTAL)] == 1024
     assert s[key(m.LOSS, loss="observer_mse")] == 0.2
     assert s[key(m.LOSS, loss="ppo_value")] == 0.3
+    assert s[key(m.LOSS, loss="joint")] == 0.9  # only runs with observer.joint_weight have it
     assert s[key(m.ROLLOUT_THROUGHPUT)] == pytest.approx(256 / 4.0)
 
 
