@@ -139,6 +139,16 @@ def cmd_train(args: argparse.Namespace, engine_factory=None, listeners=None, eng
             asked = getattr(args, flag, None)
             if asked is not None and asked != have:
                 raise ValueError(f"--resume {out}: that run is {flag} {have}, not {asked}; drop --{flag} or start a new run")
+        for flag in ("seed", "num_demos", "device", "config", "demos"):
+            if getattr(args, flag, None) is not None:
+                raise ValueError(f"--resume {out}: --{flag.replace('_', '-')} cannot change a run that exists; drop it, "
+                                 "or start a new run with --out")
+        if args.total_steps is not None:  # train a run on for longer
+            done = int(tree["iteration"]) * cfg.batch_steps
+            if args.total_steps < done:
+                raise ValueError(f"--resume {out}: that run has {done} env steps already, more than --total-steps "
+                                 f"{args.total_steps}; pass a larger total or drop --total-steps")
+            cfg = replace(cfg, total_steps=args.total_steps)  # PPO's learning rate anneals to the new end
         if run["engine"] != engine_kind:
             raise ValueError(f"--resume {out}: that run ran on the {run['engine']} engine, this one is {engine_kind}; "
                              f"resume it {'with --serial' if run['engine'] == 'serial' else 'without --serial'}")
@@ -245,7 +255,8 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--seed", type=int)
     tr.add_argument("--device", choices=("auto", "cpu", "cuda"))
     tr.add_argument("--out", help="run folder (default: runs/<algo>-<env>-s<seed>-<time>)")
-    tr.add_argument("--resume", metavar="RUN_DIR", help="continue a run from its last checkpoint")
+    tr.add_argument("--resume", metavar="RUN_DIR",
+                    help="continue a run from its last checkpoint; with --total-steps, train it on to that many")
     tr.set_defaults(func=cmd_train)
 
     ev = sub.add_parser("eval", help="evaluate a run's latest policy on the true reward")

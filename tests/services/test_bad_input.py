@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import dataclasses
 import io
+import json
 import os
 import shutil
 import socket
@@ -266,6 +267,10 @@ CASES = [
          ("that run is env InvertedPendulum-v5, not InvertedDoublePendulum-v5", "drop --env")),
     Case("resume-other-engine", run_folder, ("train", "--resume", "{run}"),
          ("ran on the serial engine", "resume it with --serial")),
+    Case("resume-new-seed", run_folder, RESUME + ("--seed", "5"),
+         ("--seed cannot change a run that exists", "start a new run with --out")),
+    Case("resume-fewer-steps", run_folder, RESUME + ("--total-steps", "128"),
+         ("that run has 256 env steps already", "pass a larger total or drop --total-steps")),
     Case("redis-unreachable", unreachable_redis, RAY_TRAIN + ("--replay", "{url}"),
          ("cannot reach Redis at 127.0.0.1:", "check that the server is running")),
     Case("redis-wrong-password", wrong_password, RAY_TRAIN + ("--replay", "{url}"),
@@ -351,6 +356,19 @@ def test_bad_input_is_refused_with_one_clear_line(tmp_path, ip_demos, tiny_run, 
     assert not failures, f"{len(failures)} of {len(argvs)} cases:\n\n" + "\n\n".join(failures)
     if skipped:
         pytest.skip(f"{len(argvs)} cases passed; not run: {', '.join(skipped)}")
+
+
+def test_resume_with_a_larger_total_trains_the_finished_run_on(tmp_path, tiny_run):
+    """The good twin of resume-fewer-steps: a finished 256-step run resumed to 512 continues its
+    counters and its curve (each iteration once) and records the new total in its config."""
+    run = tmp_path / "run"
+    shutil.copytree(tiny_run, run)
+    proc = vgaifoso(*[a.format(run=run) for a in RESUME], "--total-steps", "512")
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
+    assert [r["iteration"] for r in rows] == [1, 2, 3, 4] and rows[-1]["env_steps"] == 512
+    assert json.loads((run / "summary.json").read_text())["env_steps"] == 512
+    assert "total_steps = 512" in (run / "config.toml").read_text()
 
 
 def test_corrupt_records_in_redis_are_skipped_and_counted_and_the_iteration_goes_on(redis_server, ip_demos):
