@@ -28,7 +28,7 @@ from wsgiref.simple_server import WSGIServer
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
 from prometheus_client.exposition import start_wsgi_server
 
-from vgaifoso_core.trainer import discriminator_seconds
+from vgaifoso_core.phase_times import discriminator_seconds
 
 # -- metric names ---------------------------------------------------------------------------------
 

@@ -26,6 +26,7 @@ from .envs import PairedEnv
 from .evaluation import random_return, run_episodes
 from .divergence import SKIPPED, TrainingDiverged
 from .imitation import ABSORBING_REWARD_KEY, OBSERVER_ALGOS, ObserverRole, make_reward_model
+from .phase_times import discriminator_seconds
 from .ppo import Policy, PPOLearner
 from .replay import PairedReplay
 from .returns import normalized_return
@@ -152,12 +153,6 @@ def rollout_metrics(finished_episodes: list[tuple[float, int]], frames_rendered:
 SKIPPED_KEYS = {learner: f"{prefix}_{SKIPPED}" for learner, prefix in
                 (("observer", "observer"), ("discriminator", "discriminator"), ("policy", "ppo"))}
 """Per learner, the metrics key that says its update of the iteration was undone."""
-
-
-def discriminator_seconds(metrics: dict[str, float]) -> float | None:
-    """The discriminator's phase time: its own where an observer shares the reward model's update,
-    else (no observer) the whole update is the discriminator's."""
-    return metrics.get("time_discriminator_s", metrics.get("time_reward_model_update_s"))
 
 
 def learner_throughput(cfg: TrainConfig, metrics: dict[str, float]) -> dict[str, float]:

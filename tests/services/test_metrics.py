@@ -4,7 +4,10 @@ from __future__ import annotations
 
 import re
 import socket
+import subprocess
+import sys
 import urllib.request
+from pathlib import Path
 
 import pytest
 from prometheus_client.parser import text_string_to_metric_families
@@ -208,3 +211,11 @@ def test_stop_frees_the_port(exporter):
     assert exporter.start_http(port=port) == port
     exporter.stop()
     exporter.stop()  # idempotent
+
+
+def test_the_exporter_module_stays_light():
+    """The dashboard generator and the exporter import it; neither needs torch or MuJoCo loaded."""
+    code = "import sys, services.metrics; print(sorted({'torch', 'mujoco', 'ray'} & set(sys.modules)))"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
+                         cwd=Path(__file__).resolve().parents[2]).stdout
+    assert out.strip() == "[]"
