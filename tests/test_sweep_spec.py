@@ -198,8 +198,8 @@ def test_the_shipped_specs_load_and_plan():
     ("idp_absorbing", lambda c: c.discriminator.absorbing_state),
     ("idp_fixed_horizon", lambda c: c.env.fixed_horizon),
     ("ip_fixed_horizon", lambda c: c.env.fixed_horizon),
-    ("ip_fixed_horizon_joint", lambda c: c.env.fixed_horizon and c.observer.joint_weight == 0.5),
-    ("ip_fixed_horizon_augment", lambda c: c.env.fixed_horizon and c.observer.augment_shift == 4),
+    ("ip_joint", lambda c: c.observer.joint_weight == 0.5 and not c.env.fixed_horizon),
+    ("ip_augment", lambda c: c.observer.augment_shift == 4 and not c.env.fixed_horizon),
 ])
 def test_the_option_specs_turn_their_option_on_for_every_run(name, option):
     plan = plan_runs(load_spec(REPO_ROOT / "configs" / "sweeps" / f"{name}.toml", cwd=REPO_ROOT))
