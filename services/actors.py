@@ -29,13 +29,23 @@ from .rollout_worker import RolloutWorker
 FORWARDED_ENV = ("MUJOCO_GL", "PYOPENGL_PLATFORM", "VGAIFOSO_CACHE", "VGAIFOSO_EXPERTS")
 
 
+ACTOR_MALLOC_ENV = {"MALLOC_MMAP_THRESHOLD_": "65536"}
+"""glibc for every actor: a fixed mmap threshold. By default glibc raises it to the largest block
+freed (up to 32 MiB), after which the learners' per-minibatch arrays (megabytes each) come from the
+heap and fragment it. Measured with the soak's run (Hopper, 2 workers, 7 minutes, same code): the
+observer learner's private memory went 357 -> 723 MiB without it, and stayed at 310-317 MiB with it.
+A value already in the driver's environment or the job's is kept."""
+
+
 def runtime_env() -> dict[str, Any]:
-    """The driver's rendering/cache variables for every Ray process, except those the job's own
-    runtime env sets already (under `ray job submit`): Ray refuses to merge two runtime envs that
-    set the same variable, and the job's value is the one the user asked for."""
+    """The driver's rendering/cache variables, and `ACTOR_MALLOC_ENV`, for every Ray process, except
+    those the job's own runtime env sets already (under `ray job submit`): Ray refuses to merge two
+    runtime envs that set the same variable, and the job's value is the one the user asked for."""
     job = json.loads(os.environ.get("RAY_JOB_CONFIG_JSON_ENV_VAR", "{}") or "{}").get("runtime_env") or {}
     given = job.get("env_vars") or {}
-    return {"env_vars": {k: os.environ[k] for k in FORWARDED_ENV if k in os.environ and k not in given}}
+    env = {k: os.environ[k] for k in FORWARDED_ENV if k in os.environ and k not in given}
+    env.update({k: os.environ.get(k, v) for k, v in ACTOR_MALLOC_ENV.items() if k not in given})
+    return {"env_vars": env}
 
 
 @ray.remote(num_cpus=0)
