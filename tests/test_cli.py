@@ -63,7 +63,11 @@ def test_eval_run_dir_json(small_run):
     out = json.loads(vgaifoso("eval", str(run), "--episodes", "2", "--json").stdout)
     assert set(out) >= {"normalized_return", "mean_return", "env_steps", "algo", "env"}
     assert out["env_steps"] == 512 and out["algo"] == "vgaifo-so" and out["env"] == "InvertedPendulum-v5"
-    assert out["mean_return"] > 0
+    assert out["mean_return"] > 0 and out["actions"] == "deterministic"
+    sampled = [json.loads(vgaifoso("eval", str(run), "--episodes", "2", "--sampled", "--json", "--seed", seed).stdout)
+               for seed in ("5", "5", "6")]
+    assert all(s["actions"] == "sampled" and s["mean_return"] > 0 for s in sampled)
+    assert sampled[0]["mean_return"] == sampled[1]["mean_return"]  # the seed fixes the noise too
 
 
 def test_train_refuses_to_overwrite_a_run(small_run, ip_demos):

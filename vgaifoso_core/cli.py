@@ -188,10 +188,17 @@ def cmd_eval(args: argparse.Namespace) -> int:
     from .trainer import load_run_policy
 
     policy, cfg, tree = load_run_policy(Path(args.run_dir))
-    result = run_episodes(policy.deterministic_action, cfg.env, args.episodes, seed=args.seed)
+    act = policy.deterministic_action
+    if args.sampled:  # the policy as it acts in training: its mean plus its own Gaussian noise
+        import torch
+
+        generator = torch.Generator().manual_seed(args.seed)
+        act = lambda state: policy.act(state[None], generator)[0][0]  # noqa: E731
+    result = run_episodes(act, cfg.env, args.episodes, seed=args.seed)
     out = {"normalized_return": normalized_return(result.mean_return, tree["random_return"], tree["demonstrator_return"]),
            "mean_return": result.mean_return, "std_return": result.std_return, "env_steps": int(tree["env_steps"]),
-           "algo": cfg.algo, "env": cfg.env.id, "episodes": args.episodes}
+           "algo": cfg.algo, "env": cfg.env.id, "episodes": args.episodes,
+           "actions": "sampled" if args.sampled else "deterministic"}
     print(json.dumps(out) if args.json else " ".join(f"{k}={v}" for k, v in out.items()))
     return 0
 
@@ -264,6 +271,8 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--episodes", type=int, default=10)
     ev.add_argument("--seed", type=int, default=777)
     ev.add_argument("--json", action="store_true")
+    ev.add_argument("--sampled", action="store_true",
+                    help="sample actions from the policy as in training (default: its mean action, as the trainer evaluates)")
     ev.set_defaults(func=cmd_eval)
 
     rp = sub.add_parser("report", help="learning curves, demo-count bars, observer error and a results table from run folders")
