@@ -62,14 +62,16 @@ def ensure_ray(address: str | None) -> bool:
     """Join or start Ray; returns whether this call started it (then `close` shuts it down)."""
     if ray.is_initialized():
         return False
-    options = dict(address=address, runtime_env=runtime_env(), include_dashboard=False, log_to_driver=True,
-                   configure_logging=False)
+    def init(**system_config) -> None:
+        ray.init(address=address, runtime_env=runtime_env(), include_dashboard=False, log_to_driver=True,
+                 configure_logging=False, **system_config)
+
     try:
-        ray.init(**options, _system_config=LOCAL_RAY_SYSTEM_CONFIG)
+        init(_system_config=LOCAL_RAY_SYSTEM_CONFIG)
     except ValueError as err:  # joining a running cluster (an address, $RAY_ADDRESS, or one found locally)
         if "existing cluster" not in str(err):
             raise
-        ray.init(**options)
+        init()
     return True
 
 
