@@ -12,7 +12,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from .replay.store import Key, ReplayStore
+from .replay.store import Key, ReplayStore, held_chain
 
 
 class _Frames:
@@ -95,11 +95,7 @@ class StoreReplayView:
                 f"(raise observer.fifo_capacity), or corrupt ({self.store.rejected_count} records rejected so far)")
         rows = np.empty((len(wanted), stack), dtype=np.int64)
         for i, (ep, t) in enumerate(wanted):
-            chain = [held[(ep, t)]]  # newest first, as far as held: the rule of `store.assemble`
-            for older in range(t - 1, max(t - stack, -1), -1):
-                if (row := held.get((ep, older))) is None:
-                    break
-                chain.append(row)
+            chain = held_chain(ep, t, stack, held.get)
             for j in range(stack):
                 rows[i, stack - 1 - j] = chain[min(j, len(chain) - 1)]
         return batch.stacks[rows, 0], batch.states[rows[:, -1]]

@@ -16,7 +16,7 @@ import numpy as np
 from .records import StepRecord
 from .store import (
     Key, ReplayStore, StackBatch, assemble, check_batch, check_capacity, check_run_id,
-    check_sample_args, signature, uniform_ranks,
+    check_sample_args, held_chain, signature, uniform_ranks,
 )
 
 
@@ -96,18 +96,7 @@ class EmbeddedStore(ReplayStore):
             return self._stacks(keys, stack)
 
     def _stacks(self, keys: Sequence[Key], stack: int) -> StackBatch:
-        chains = []
-        for episode_id, t in keys:
-            rec = self._records.get((episode_id, t))
-            if rec is None:
-                continue
-            chain = [rec]
-            for older in range(t - 1, max(t - stack, -1), -1):
-                prev = self._records.get((episode_id, older))
-                if prev is None:
-                    break  # evicted: the episode's held frames are a suffix of it
-                chain.append(prev)
-            chains.append(chain)
+        chains = [chain for episode_id, t in keys if (chain := held_chain(episode_id, t, stack, self._records.get))]
         return assemble(chains, stack, self._frame_shape, self._state_dim)
 
     def get_records(self, keys: Sequence[Key]) -> list[StepRecord | None]:

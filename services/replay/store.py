@@ -11,8 +11,8 @@ from __future__ import annotations
 
 import re
 from abc import ABC, abstractmethod
-from collections.abc import Sequence
-from typing import NamedTuple
+from collections.abc import Callable, Sequence
+from typing import NamedTuple, TypeVar
 from urllib.parse import urlsplit
 
 import numpy as np
@@ -20,6 +20,8 @@ import numpy as np
 from vgaifoso_core.replay import uniform_ranks  # noqa: F401  (re-exported: the stores sample with it)
 
 from .records import StepRecord
+
+T = TypeVar("T")
 
 Key = tuple[str, int]
 """(episode_id, t): the address of one record."""
@@ -92,6 +94,18 @@ def check_batch(records: Sequence[StepRecord], run_id: str) -> None:
         keys.add(rec.key)
         if signature(rec) != first:
             raise ValueError(f"records of one batch differ in frame/state shape: {signature(rec)} vs {first}")
+
+
+def held_chain(episode_id: str, t: int, stack: int, held: Callable[[Key], T | None]) -> list[T]:
+    """What `held` gives for (episode_id, t), t-1, ... newest first, for up to `stack` entries, stopping
+    at the first it lacks (an evicted older frame; the episode's start). [] when t itself is lacking.
+    The one chain rule behind every stack: `assemble` repeats a short chain's oldest entry."""
+    chain: list[T] = []
+    for older in range(t, max(t - stack, -1), -1):
+        if (item := held((episode_id, older))) is None:
+            break
+        chain.append(item)
+    return chain
 
 
 def assemble(chains: list[list[StepRecord]], stack: int, frame_shape: tuple[int, ...], state_dim: int) -> StackBatch:
