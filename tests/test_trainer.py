@@ -10,6 +10,7 @@ import pytest
 import torch
 
 from conftest import tiny_config
+from vgaifoso_core.checkpoint import load_checkpoint
 from vgaifoso_core.config import ALGORITHMS
 from vgaifoso_core.demos import ExpertStates, StatesPurpose, load_demo_video, load_expert_states
 from vgaifoso_core.trainer import METRICS_FILE, ImitationTrainer, load_run_policy
@@ -106,8 +107,6 @@ def test_gaifo_needs_the_states_file(ip_demos, tmp_path):
 
 
 def test_restore_continues_counters_weights_and_curve(ip_demos, tmp_path):
-    from vgaifoso_core.checkpoint import load_checkpoint
-
     first = make_trainer("gaifo", ip_demos, tmp_path, total_steps=1024)
     with open(tmp_path / METRICS_FILE, "w") as f:
         for _ in range(3):
@@ -122,6 +121,26 @@ def test_restore_continues_counters_weights_and_curve(ip_demos, tmp_path):
     second.run()
     rows = [json.loads(line) for line in (tmp_path / METRICS_FILE).read_text().splitlines()]
     assert [r["iteration"] for r in rows] == [1, 2, 3, 4] and rows[-1]["env_steps"] == 1024
+
+
+def test_a_checkpoint_from_before_the_per_role_generators_still_resumes(ip_demos, tmp_path):
+    """Runs saved before rollouts, PPO and the observer had generators of their own (their trees lack
+    them, and the observer's state is the bare network state) resume with their weights and counters."""
+    first = make_trainer("vgaifo-so", ip_demos, tmp_path, total_steps=1024)
+    first._iteration()
+    first.save()
+    tree = load_checkpoint(tmp_path / "checkpoint.pt")
+    engine = tree["engine"]
+    del engine["rollout_generator"], engine["policy_generator"]
+    engine["reward_model"]["observer"] = engine["reward_model"]["observer"]["observer"]
+    second = make_trainer("vgaifo-so", ip_demos, tmp_path, total_steps=1024)
+    second.restore(tree)
+    assert (second.iteration, second.engine.env_steps) == (1, 256)
+    assert_same_weights(weights(second), weights(first))
+    for name, param in first.engine.reward_model.observer.observer.state_dict()["network"].items():
+        assert torch.equal(second.engine.reward_model.observer.observer.state_dict()["network"][name], param)
+    second.run()
+    assert second.engine.env_steps == 1024
 
 
 def test_learner_throughput_by_hand():

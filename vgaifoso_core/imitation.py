@@ -229,6 +229,11 @@ class ObserverRole:
         return {"observer": self.observer.state_dict(), "torch_generator": self.generator.get_state()}
 
     def load_state_dict(self, state: dict) -> None:
+        if "torch_generator" not in state:
+            # A checkpoint from before the role had its own generator: the observer's state alone. Its
+            # augmentation shifts restart from the seed, so the resumed run is not bit-identical.
+            self.observer.load_state_dict(state)
+            return
         self.observer.load_state_dict(state["observer"])
         self.generator.set_state(state["torch_generator"])
 

@@ -133,8 +133,11 @@ class SerialEngine:
         self.reward_model.load_state_dict(tree["reward_model"])
         self.rng.bit_generator.state = tree["numpy_rng"]
         self.generator.set_state(tree["torch_generator"])
-        self.rollout_generator.set_state(tree["rollout_generator"])
-        self.policy_generator.set_state(tree["policy_generator"])
+        # Checkpoints from before rollouts and PPO had generators of their own lack these two; those
+        # runs go on with the generators seeded at construction (a resume that is not bit-identical).
+        if "rollout_generator" in tree:
+            self.rollout_generator.set_state(tree["rollout_generator"])
+            self.policy_generator.set_state(tree["policy_generator"])
         self.collector.total_steps = int(tree["env_steps"])
 
     def close(self) -> None:
