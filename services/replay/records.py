@@ -152,18 +152,16 @@ _WIRE_KEYS = frozenset(("schema", *_FIELDS))
 
 def _pack_array(name: str, array: np.ndarray) -> list[Any]:
     dtype = _ARRAY_DTYPES[name]
-    data = np.ascontiguousarray(array, dtype=dtype)
-    return [dtype.str, list(data.shape), data.tobytes()]
+    data = array if array.dtype == dtype and array.flags.c_contiguous else np.ascontiguousarray(array, dtype=dtype)
+    return [dtype.str, list(data.shape), memoryview(data).cast("B")]  # msgpack packs it as bin, uncopied
 
 
 def encode_record(rec: StepRecord, max_bytes: int = DEFAULT_MAX_RECORD_BYTES) -> bytes:
     """msgpack bytes of a record; ValueError if it would exceed `max_bytes` (readers would refuse it)."""
-    table: dict[str, Any] = {"schema": SCHEMA_VERSION}
-    for name in _FIELDS:
-        value = getattr(rec, name)
-        if name in _ARRAY_DTYPES and value is not None:
-            value = _pack_array(name, value)
-        table[name] = value
+    table: dict[str, Any] = {"schema": SCHEMA_VERSION, **rec.__dict__}  # __dict__: exactly the fields
+    for name in _ARRAY_DTYPES:
+        if table[name] is not None:
+            table[name] = _pack_array(name, table[name])
     data = msgpack.packb(table, use_bin_type=True)
     if len(data) > max_bytes:
         raise ValueError(f"encoded record is {len(data)} bytes, over the limit of {max_bytes}")
@@ -194,32 +192,29 @@ def decode_record(data: bytes, max_bytes: int = DEFAULT_MAX_RECORD_BYTES) -> Ste
         missing = sorted(_WIRE_KEYS - table.keys())
         extra = sorted(map(str, table.keys() - _WIRE_KEYS))
         raise RecordError(f"record fields wrong: missing {missing}, unknown {extra}")
-    values = {name: table[name] for name in _FIELDS}
-    _check_wire_types(values)
+    del table["schema"]  # what is left is exactly the record's fields
+    for name, types in _WIRE_TYPES:
+        if type(table[name]) not in types:
+            raise RecordError(f"field {name} has wire type {type(table[name]).__name__}")
     for name in _ARRAY_DTYPES:
-        if values[name] is not None:
-            values[name] = _unpack_array(name, values[name])
-    if problem := _record_problem(values):
+        if table[name] is not None:
+            table[name] = _unpack_array(name, table[name])
+    if problem := _record_problem(table):
         raise RecordError(f"invalid record: {problem}")
     # The wire types are exact and the arrays read-only views of the right dtype, which is everything
     # __post_init__ would convert: build the record without converting again (decoding is the hot path).
     rec = StepRecord.__new__(StepRecord)
-    rec.__dict__.update(values)
+    rec.__dict__.update(table)
     return rec
 
 
-def _check_wire_types(values: dict[str, Any]) -> None:
-    """Exact wire types, so that e.g. a bool never passes for an int nor an int for a float."""
-    expected = {
-        "run_id": (str,), "episode_id": (str,), "worker_id": (int,), "seq": (int,), "t": (int,),
-        "policy_version": (int,), "terminated": (bool,), "truncated": (bool,),
-        "log_prob": (float, type(None)), "value": (float, type(None)),
-        "state": (list,), "frame": (list,), "action": (list, type(None)),
-    }
-    for name, types in expected.items():
-        value = values[name]
-        if type(value) not in types:
-            raise RecordError(f"field {name} has wire type {type(value).__name__}")
+_WIRE_TYPES = (
+    ("run_id", (str,)), ("episode_id", (str,)), ("worker_id", (int,)), ("seq", (int,)), ("t", (int,)),
+    ("policy_version", (int,)), ("terminated", (bool,)), ("truncated", (bool,)),
+    ("log_prob", (float, type(None))), ("value", (float, type(None))),
+    ("state", (list,)), ("frame", (list,)), ("action", (list, type(None))),
+)
+"""Each field's exact wire types, so that e.g. a bool never passes for an int nor an int for a float."""
 
 
 def _bad_shape(name: str, shape: Any) -> RecordError:
@@ -244,4 +239,4 @@ def _unpack_array(name: str, packed: list[Any]) -> np.ndarray:
         raise RecordError(f"array {name} data must be msgpack bin, got {type(raw).__name__}")
     if count != len(raw):
         raise RecordError(f"array {name}: shape {shape} needs {count} bytes, got {len(raw)}")
-    return np.frombuffer(raw, dtype=_ARRAY_DTYPES[name]).reshape(shape)  # read-only view of immutable bytes
+    return np.ndarray(shape, _ARRAY_DTYPES[name], raw)  # a read-only view of the immutable bytes

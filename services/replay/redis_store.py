@@ -25,6 +25,7 @@ import time
 from collections.abc import Callable, Sequence
 from typing import Any, TypeVar
 
+import msgpack
 import numpy as np
 import redis
 from redis.backoff import NoBackoff
@@ -41,16 +42,18 @@ T = TypeVar("T")
 
 _INDEX = """#!lua
 local capacity, limit = tonumber(ARGV[1]), tonumber(ARGV[2])
-local sig, prefix, n = ARGV[3], ARGV[4], tonumber(ARGV[5])
+local sig, prefix = ARGV[3], ARGV[4]
+local rows = ARGV[5] and cmsgpack.unpack(ARGV[5]) or {}
+local n = #rows / 4
 local index, seqs, nbytes, counter, meta = KEYS[1], KEYS[2], KEYS[3], KEYS[4], KEYS[5]
 if n > 0 then
   local score = redis.call('INCRBY', counter, n) - n
   local added = 0
   for i = 0, n - 1 do
     score = score + 1
-    redis.call('ZADD', index, score, ARGV[6 + 4 * i])
-    added = added + tonumber(ARGV[9 + 4 * i])
-    local w, s = ARGV[7 + 4 * i], ARGV[8 + 4 * i]
+    redis.call('ZADD', index, score, rows[1 + 4 * i])
+    added = added + tonumber(rows[4 + 4 * i])
+    local w, s = rows[2 + 4 * i], rows[3 + 4 * i]
     if tonumber(s) > tonumber(redis.call('HGET', seqs, w) or '-1') then redis.call('HSET', seqs, w, s) end
   end
   redis.call('INCRBY', nbytes, added)
@@ -74,9 +77,10 @@ return {excess, size}
 """
 """Indexes records whose values the same transaction has just SET (the bytes never enter Lua, which
 copies every argument: passing 12 kB frames through the script halved the write rate). KEYS: index,
-seq, bytes, counter, meta. ARGV: capacity, eviction limit, signature, record key prefix, n, then
-per record: member, worker_id, seq, value length. Evicts the oldest beyond capacity. Returns
-{evicted, size}."""
+seq, bytes, counter, meta. ARGV: capacity, eviction limit, signature, record key prefix, and
+(optional) one msgpack array of the new records' rows, flat: member, worker_id, seq, value length
+as strings. One argument instead of four per record: redis-py packs each argument in Python, and
+1024 of them cost more than the msgpack. Evicts the oldest beyond capacity. Returns {evicted, size}."""
 
 _RANKS = """#!lua flags=no-writes
 local size = redis.call('ZCARD', KEYS[1])
@@ -252,11 +256,16 @@ class RedisStore(ReplayStore):
             last[rec.worker_id] = rec.seq
             fresh.append((rec, blob))
         pipe = self._client.pipeline(transaction=True)
-        args: list[Any] = [self.capacity, max(len(fresh), 1024), sig, self._record_prefix, len(fresh)]
-        for rec, blob in fresh:
-            member = self._member(rec.key)
-            pipe.set(self._record_prefix + member, blob)
-            args += [member, rec.worker_id, rec.seq, len(blob)]
+        args: list[Any] = [self.capacity, max(len(fresh), 1024), sig, self._record_prefix]
+        if fresh:
+            rows: list[str] = []
+            for rec, blob in fresh:
+                member = self._member(rec.key)
+                # A SET per record, not one MSET: hiredis packs a command of many large arguments
+                # several times slower than the same bytes as separate commands.
+                pipe.set(self._record_prefix + member, blob)
+                rows += [member, str(rec.worker_id), str(rec.seq), str(len(blob))]
+            args.append(msgpack.packb(rows, use_bin_type=True))
         self._index_script(keys=self._keys, args=args, client=pipe)
         try:
             evicted, size = pipe.execute()[-1]
@@ -265,7 +274,7 @@ class RedisStore(ReplayStore):
                 raise OutOfMemoryError(str(err)) from None
             raise
         while int(size) > self.capacity:  # capacity lowered since the last writer: evict the rest
-            evicted, size = self._index_script(keys=self._keys, args=args[:4] + [0])
+            evicted, size = self._index_script(keys=self._keys, args=args[:4])
         return len(fresh)
 
     def clear(self) -> None:

@@ -80,7 +80,7 @@ def check_batch(records: Sequence[StepRecord], run_id: str) -> None:
     """Reject batches that a store cannot hold consistently, before anything is written."""
     latest: dict[int, int] = {}
     keys: set[Key] = set()
-    first = signature(records[0]) if records else ""
+    first = (records[0].frame.shape, records[0].state.shape) if records else None
     for rec in records:
         if not isinstance(rec, StepRecord):
             raise TypeError(f"put takes StepRecords, got {type(rec).__name__}")
@@ -92,8 +92,8 @@ def check_batch(records: Sequence[StepRecord], run_id: str) -> None:
         if rec.key in keys:
             raise ValueError(f"record {rec.key} twice in one batch")
         keys.add(rec.key)
-        if signature(rec) != first:
-            raise ValueError(f"records of one batch differ in frame/state shape: {signature(rec)} vs {first}")
+        if (rec.frame.shape, rec.state.shape) != first:
+            raise ValueError(f"records of one batch differ in frame/state shape: {signature(rec)} vs {signature(records[0])}")
 
 
 def held_chain(episode_id: str, t: int, stack: int, held: Callable[[Key], T | None]) -> list[T]:
