@@ -29,6 +29,8 @@ def check_replay(spec: str, run_id: str, cfg) -> None:
 def cmd_train(args: argparse.Namespace) -> int:
     from .metrics import MetricsExporter
 
+    if args.serial is None:  # not given: a new run goes on Ray, a resumed one on the engine it ran on
+        args.serial = core_cli.resumed_engine(args) == "serial"
     if args.serial and args.replay:
         raise ValueError("--replay needs the Ray runtime: the --serial mode keeps its replay in the process; "
                          "drop one of the two")
@@ -63,7 +65,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser = core_cli.build_parser()
     train = next(a for a in parser._subparsers._group_actions[0].choices.values() if a.prog.endswith(" train"))
     group = train.add_argument_group("runtime (Ray)")
-    group.add_argument("--serial", action="store_true", help="run in this one process, without Ray")
+    group.add_argument("--serial", action="store_true", default=None,
+                       help="run in this one process, without Ray (a resumed run: as it ran before)")
     group.add_argument("--address", help="Ray cluster to join (default: $RAY_ADDRESS, else a local Ray)")
     group.add_argument("--replay", help="replay store: a redis://[:password@]host:port/db URL (default: embedded)")
     group.add_argument("--workers", type=int, default=2, help="rollout worker actors")

@@ -120,6 +120,16 @@ def _not_a_run(out: Path) -> ValueError:
                       "that `vgaifoso train` wrote, or drop --resume to start a new run")
 
 
+def resumed_engine(args: argparse.Namespace) -> str | None:
+    """The engine ("serial" or "ray") of the run that --resume names, None if there is none to read
+    (cmd_train then says what is wrong with the folder)."""
+    resume = getattr(args, "resume", None)
+    try:
+        return json.loads((Path(resume) / RUN_FILE).read_text()).get("engine") if resume else None
+    except (OSError, ValueError, AttributeError):
+        return None
+
+
 def cmd_train(args: argparse.Namespace, engine_factory=None, listeners=None, engine_kind: str = "serial") -> int:
     """Train (or resume) one run. The services CLI passes the Ray engine and the metrics exporter."""
     from .checkpoint import load_checkpoint

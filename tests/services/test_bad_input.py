@@ -265,8 +265,8 @@ CASES = [
          ("that run is algo gaifo, not vgaifo-so", "drop --algo or start a new run")),
     Case("resume-other-env", run_folder, RESUME + ("--env", "InvertedDoublePendulum-v5"),
          ("that run is env InvertedPendulum-v5, not InvertedDoublePendulum-v5", "drop --env")),
-    Case("resume-other-engine", run_folder, ("train", "--resume", "{run}"),
-         ("ran on the serial engine", "resume it with --serial")),
+    Case("resume-serial-run-with-redis", run_folder, ("train", "--resume", "{run}", "--replay", "redis://:pw@127.0.0.1:1/0"),
+         ("--replay needs the Ray runtime", "drop one of the two")),
     Case("resume-new-seed", run_folder, RESUME + ("--seed", "5"),
          ("--seed cannot change a run that exists", "start a new run with --out")),
     Case("resume-fewer-steps", run_folder, RESUME + ("--total-steps", "128"),
@@ -360,10 +360,11 @@ def test_bad_input_is_refused_with_one_clear_line(tmp_path, ip_demos, tiny_run, 
 
 def test_resume_with_a_larger_total_trains_the_finished_run_on(tmp_path, tiny_run):
     """The good twin of resume-fewer-steps: a finished 256-step run resumed to 512 continues its
-    counters and its curve (each iteration once) and records the new total in its config."""
+    counters and its curve (each iteration once) and records the new total in its config. No
+    --serial: a resumed run goes on with the engine it ran on (this one serial, so no Ray starts)."""
     run = tmp_path / "run"
     shutil.copytree(tiny_run, run)
-    proc = vgaifoso(*[a.format(run=run) for a in RESUME], "--total-steps", "512")
+    proc = vgaifoso("train", "--resume", str(run), "--total-steps", "512")
     assert proc.returncode == 0, proc.stderr[-3000:]
     rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
     assert [r["iteration"] for r in rows] == [1, 2, 3, 4] and rows[-1]["env_steps"] == 512
