@@ -161,3 +161,16 @@ def test_paper_numbers_appear_only_beside_the_papers_demo_count(runs):
     row = table_row(Series("InvertedPendulum-v5", "gaifo", 10, "", (as_ten,)), 0.95)
     text = results_markdown([row], [], {}, 0.95, ["x"])
     assert "| gaifo | 10 | 1 (seed 3) (1 not finished) |" in text and "| ~1.00 |" in text
+
+
+def test_palette_gives_each_variant_its_own_color_and_algorithms_theirs():
+    """Variant colors by label order, no two alike while the palette lasts (a hash of the label, as
+    before, can give two variants one color); an algorithm keeps its color beside its variants."""
+    from vgaifoso_core.report import _COLORS, _VARIANT_COLORS, palette
+
+    plain = [Series("E", algo, 10, "", ()) for algo in ("gaifo", "vgaifo-so")]
+    variants = [Series("E", "vgaifo-so", 10, f"observer.option={i}", ()) for i in range(len(_VARIANT_COLORS))]
+    colors = palette(plain + variants[::-1])
+    assert colors["gaifo"] == _COLORS["gaifo"] and colors["vgaifo-so"] == _COLORS["vgaifo-so"]
+    assert [colors[s.label] for s in variants] == list(_VARIANT_COLORS)
+    assert palette(variants[:2]) == {s.label: c for s, c in zip(variants[:2], _VARIANT_COLORS)}

@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import json
 import math
-import zlib
 from collections import defaultdict
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
@@ -415,15 +414,17 @@ def _panels(plt, n: int, width: float = 5.0, height: float = 3.6):
 _VARIANT_COLORS = ("tab:orange", "tab:olive", "tab:cyan", "tab:pink", "gold", "navy", "lime", "maroon")
 
 
-def _color(s: Series) -> str:
-    """One color per algorithm; a config variant gets one of its own, the same in every figure."""
-    if not s.variant:
-        return _COLORS.get(s.algo, "black")
-    return _VARIANT_COLORS[zlib.crc32(s.label.encode()) % len(_VARIANT_COLORS)]
+def palette(series: Sequence[Series]) -> dict[str, str]:
+    """Color per series label, for every figure of one report: each algorithm its fixed color, and
+    the config variants the variant colors in label order, so that no two share one (up to 8)."""
+    colors = {s.label: _COLORS.get(s.algo, "black") for s in series if not s.variant}
+    variants = sorted({s.label for s in series if s.variant})
+    colors.update({label: _VARIANT_COLORS[i % len(_VARIANT_COLORS)] for i, label in enumerate(variants)})
+    return colors
 
 
-def _style(s: Series) -> dict:
-    return {"color": _color(s), "ls": "--" if s.is_control else "-"}
+def _style(s: Series, colors: dict[str, str]) -> dict:
+    return {"color": colors[s.label], "ls": "--" if s.is_control else "-"}
 
 
 def _draw_band(ax, band, style: dict, label: str) -> tuple[float, float]:
@@ -452,8 +453,9 @@ def _label_n(s: Series, n_max: int) -> str:
     return f"{s.label} (n={n_max})"
 
 
-def plot_learning_curves(series: Sequence[Series], out: Path) -> str | None:
+def plot_learning_curves(series: Sequence[Series], out: Path, colors: dict[str, str] | None = None) -> str | None:
     """Average true return vs env steps, per env; returns why it was not drawn, or None."""
+    colors = colors or palette(series)
     envs = list(dict.fromkeys(s.env for s in series))
     if not envs:
         return "no runs"
@@ -466,7 +468,7 @@ def plot_learning_curves(series: Sequence[Series], out: Path) -> str | None:
         for s in shown:
             curves = [c for c in (r.return_curve() for r in s.runs) if c.x]
             if curves:
-                ranges.append(_draw_band(ax, aggregate_curves(curves), _style(s), _label_n(s, len(curves))))
+                ranges.append(_draw_band(ax, aggregate_curves(curves), _style(s, colors), _label_n(s, len(curves))))
         drawn = len(ranges)
         for key, style, label in (("demonstrator_return", dict(color="green", ls=":", lw=1.0), "demonstrations"),
                                   ("random_return", dict(color="black", ls=":", lw=0.8), "random")):
@@ -498,8 +500,9 @@ def _save(fig, out: Path, title: str) -> None:
     _pyplot().close(fig)
 
 
-def plot_demo_count(rows: Sequence[TableRow], out: Path) -> str | None:
+def plot_demo_count(rows: Sequence[TableRow], out: Path, colors: dict[str, str] | None = None) -> str | None:
     """Final normalized return vs number of demos, bars per algorithm, per env."""
+    colors = colors or palette([r.series for r in rows])
     envs = list(dict.fromkeys(r.series.env for r in rows if r.final is not None))
     if not envs:
         return "no run has an evaluation yet"
@@ -517,7 +520,7 @@ def plot_demo_count(rows: Sequence[TableRow], out: Path) -> str | None:
             errs = [mine[k].final.half_width if mine[k].final.n >= 2 else 0.0 for k in counts if k in mine]
             s = next(iter(mine.values())).series
             ns = sorted({mine[k].final.n for k in mine})
-            ax.bar(xs, means, width, yerr=errs, capsize=3, color=_color(s),
+            ax.bar(xs, means, width, yerr=errs, capsize=3, color=colors[label],
                    hatch="//" if s.is_control else None, alpha=0.6 if s.is_control else 0.9,
                    label=f"{label} (n={'/'.join(map(str, ns))})")
         ax.axhline(1.0, color="green", ls=":", lw=1.0)
@@ -529,8 +532,9 @@ def plot_demo_count(rows: Sequence[TableRow], out: Path) -> str | None:
     return None
 
 
-def plot_observer(series: Sequence[Series], out: Path) -> str | None:
+def plot_observer(series: Sequence[Series], out: Path, colors: dict[str, str] | None = None) -> str | None:
     """The observer's L2 error on the expert's states vs observer update (iteration), per env."""
+    colors = colors or palette(series)
     with_data = [s for s in series if any(r.observer_curve().x for r in s.runs)]
     envs = list(dict.fromkeys(s.env for s in with_data))
     if not envs:
@@ -543,7 +547,7 @@ def plot_observer(series: Sequence[Series], out: Path) -> str | None:
         ranges = []
         for s in (s for s in candidates if s.num_demos == k):
             curves = [c for c in (r.observer_curve() for r in s.runs) if c.x]
-            ranges.append(_draw_band(ax, aggregate_curves(curves), _style(s), _label_n(s, len(curves))))
+            ranges.append(_draw_band(ax, aggregate_curves(curves), _style(s, colors), _label_n(s, len(curves))))
         _set_ylim(ax, ranges, log=True)
         ax.set_yscale("log")
         _dress(ax, f"{env} ({k} demos)", "observer update (iteration)", "mean L2 error on expert states")
@@ -579,9 +583,10 @@ def make_report(paths: Sequence[str | Path], out_dir: Path, target: float = 0.95
     out_dir.mkdir(parents=True, exist_ok=True)
     series = group_runs(records)
     rows = tuple(table_row(s, target) for s in series)
-    figures = {CURVES_FILE: plot_learning_curves(series, out_dir / CURVES_FILE),
-               DEMO_COUNT_FILE: plot_demo_count(rows, out_dir / DEMO_COUNT_FILE),
-               OBSERVER_FILE: plot_observer(series, out_dir / OBSERVER_FILE)}
+    colors = palette(series)  # one for all figures: a series has the same color in each
+    figures = {CURVES_FILE: plot_learning_curves(series, out_dir / CURVES_FILE, colors),
+               DEMO_COUNT_FILE: plot_demo_count(rows, out_dir / DEMO_COUNT_FILE, colors),
+               OBSERVER_FILE: plot_observer(series, out_dir / OBSERVER_FILE, colors)}
     for name, why in figures.items():
         if why is not None and (out_dir / name).exists():
             (out_dir / name).unlink()  # a figure from an earlier report of other runs would mislead
