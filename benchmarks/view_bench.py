@@ -48,11 +48,17 @@ def main() -> None:
                 t = time.perf_counter()
                 view.stacks(view.register(keys), 3)
                 spent.append(time.perf_counter() - t)
-        a, b = (statistics.median(times[k]) for k in (WholeStacksView, StoreReplayView))
-        print(f"{len(keys)} stacks of 3 64x64 frames from a ReplayActor, median of {args.repeats}:")
-        print(f"  whole stacks from the store (before)    {a * 1000:8.1f} ms")
-        print(f"  records once, stacked in the learner    {b * 1000:8.1f} ms")
-        print(f"  speed-up                                {a / b:8.2f}x")
+        # Each read takes either about 50 ms or about 200 ms here, for both views alike (stalls in
+        # Ray's transfer of the result): the median moves with how many stalls each drew, the
+        # minimum is the read itself. Both are printed, and every run.
+        for name, pick in (("median", statistics.median), ("minimum", min)):
+            a, b = (pick(times[k]) for k in (WholeStacksView, StoreReplayView))
+            print(f"{len(keys)} stacks of 3 64x64 frames from a ReplayActor, {name} of {args.repeats}:")
+            print(f"  whole stacks from the store (before)    {a * 1000:8.1f} ms")
+            print(f"  records once, stacked in the learner    {b * 1000:8.1f} ms")
+            print(f"  speed-up                                {a / b:8.2f}x")
+        for kind, spent in times.items():
+            print(f"  {kind.__name__} runs (ms): {[round(x * 1000) for x in spent]}")
     finally:
         ray.shutdown()
 
