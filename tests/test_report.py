@@ -64,7 +64,9 @@ def expected(run_dirs: list[Path], target: float) -> dict:
     n = len(finals)
     half = T975[n - 1] * finals.std(ddof=1) / math.sqrt(n) if n > 1 else math.nan
     steps = [next((r["env_steps"] for r in e if r["normalized_return"] >= target), None) for e in evals]
+    last5 = np.mean([np.mean([r["normalized_return"] for r in e[-5:]]) for e in evals])
     return {"mean": finals.mean(), "low": finals.mean() - half, "high": finals.mean() + half, "n": n, "steps": steps,
+            "last5": last5,
             "return": np.mean([e[-1]["eval_mean_return"] for e in evals]),
             "env_steps": np.mean([metrics(d)[-1]["env_steps"] for d in run_dirs])}
 
@@ -85,6 +87,7 @@ def test_table_numbers_come_from_the_metrics_files(runs, tmp_path):
         assert row.final.n == want["n"] == len(row.series.runs)
         assert row.final.mean == pytest.approx(want["mean"], abs=1e-12)
         assert row.final_return == pytest.approx(want["return"], abs=1e-9)
+        assert row.last_evals == pytest.approx(want["last5"], abs=1e-12) and f"| {want['last5']:.3f} |" in text
         assert row.env_steps == pytest.approx(want["env_steps"])
         assert list(row.steps_to_target) == want["steps"]
         if want["n"] > 1:
@@ -174,3 +177,17 @@ def test_palette_gives_each_variant_its_own_color_and_algorithms_theirs():
     assert colors["gaifo"] == _COLORS["gaifo"] and colors["vgaifo-so"] == _COLORS["vgaifo-so"]
     assert [colors[s.label] for s in variants] == list(_VARIANT_COLORS)
     assert palette(variants[:2]) == {s.label: c for s, c in zip(variants[:2], _VARIANT_COLORS)}
+
+
+def test_last_evaluations_mean_by_hand():
+    from vgaifoso_core.report import RunRecord
+
+    scores = [0.1, 0.9, 0.2, 1.0, 0.3, 0.6, 0.4]  # a swinging policy: the final score alone says 0.4
+    rows = tuple(row for i, x in enumerate(scores)  # an evaluation every other iteration
+                 for row in ({"iteration": 2 * i + 1, "env_steps": 512 * i + 256, "normalized_return": x},
+                             {"iteration": 2 * i + 2, "env_steps": 512 * i + 512}))
+    run = RunRecord(Path("r"), tiny_config("gaifo"), rows, None)
+    assert run.final_normalized == 0.4
+    assert run.last_mean_normalized(5) == pytest.approx((0.2 + 1.0 + 0.3 + 0.6 + 0.4) / 5)
+    assert run.last_mean_normalized(50) == pytest.approx(sum(scores) / 7)
+    assert RunRecord(Path("r"), tiny_config("gaifo"), ({"iteration": 1, "env_steps": 256},), None).last_mean_normalized(5) is None

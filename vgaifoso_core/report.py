@@ -40,6 +40,7 @@ CURVES_FILE = "learning_curves.png"
 DEMO_COUNT_FILE = "demo_count.png"
 OBSERVER_FILE = "observer_l2.png"
 RESULTS_FILE = "results.md"
+LAST_EVALS = 5  # the table's steadier score: each run's mean over its last 5 evaluations
 
 # Keys that do not make two runs different experiments: the seed, and how often a run is looked at,
 # saved and stopped (a run stopped at the target still says what it reached, and when).
@@ -91,6 +92,12 @@ class RunRecord:
     def final_normalized(self) -> float | None:
         evals = self.evals
         return float(evals[-1]["normalized_return"]) if evals else None
+
+    def last_mean_normalized(self, k: int) -> float | None:
+        """Mean normalized return of the last k evaluations (fewer if the run has fewer): steadier than
+        the final one where a policy's score swings from evaluation to evaluation (Hopper)."""
+        evals = self.evals[-k:]
+        return float(np.mean([r["normalized_return"] for r in evals])) if evals else None
 
     @property
     def final_return(self) -> float | None:
@@ -251,6 +258,8 @@ class TableRow:
     # Final normalized return over the runs that have an evaluation.
     final: Interval | None
     iqm: float | None
+    # Mean over runs of each run's mean normalized return over its last LAST_EVALS evaluations.
+    last_evals: float | None
     final_return: float | None
     # Env steps to the target, per run (None: not reached).
     steps_to_target: tuple[int | None, ...]
@@ -266,10 +275,12 @@ class TableRow:
 def table_row(s: Series, target: float) -> TableRow:
     finals = s.finals()
     returns = [r.final_return for r in s.runs if r.final_return is not None]
+    lasts = [x for x in (r.last_mean_normalized(LAST_EVALS) for r in s.runs) if x is not None]
     return TableRow(
         series=s,
         final=t_interval(finals) if finals else None,
         iqm=iqm(finals) if finals else None,
+        last_evals=float(np.mean(lasts)) if lasts else None,
         final_return=float(np.mean(returns)) if returns else None,
         steps_to_target=tuple(r.steps_to(target) for r in s.runs),
         env_steps=float(np.mean([r.env_steps for r in s.runs])),
@@ -357,7 +368,8 @@ def results_markdown(rows: Sequence[TableRow], notes: Sequence[str], figures: di
         "",
         "Normalized return: 0 = uniform random actions, 1 = the demonstrations' mean return (true env reward, "
         "deterministic policy). *Final* is each run's last evaluation; mean with a 95% Student-t interval and the "
-        "IQM (interquartile mean) over runs; n = runs (seeds). *Paper*: the authors' poster as copied in DESIGN.md "
+        f"IQM (interquartile mean) over runs; n = runs (seeds). *Last {LAST_EVALS}*: each run's mean over its last "
+        f"{LAST_EVALS} evaluations, averaged over runs. *Paper*: the authors' poster as copied in DESIGN.md "
         f"section 4 (`-v2` envs, {PAPER_ENV_STEPS / 1e6:g}M env steps, {PAPER_NUM_DEMOS} demos, read off plots), so only "
         f"rows with {PAPER_NUM_DEMOS} demos have one. *Steps to {target:g}*: mean env steps to the first evaluation at "
         f"or above {target:g}, over the runs that reached it (reached/runs).",
@@ -372,14 +384,15 @@ def results_markdown(rows: Sequence[TableRow], notes: Sequence[str], figures: di
     for env in envs:
         env_rows = [r for r in rows if r.series.env == env]
         lines += [f"## {env}", "", control_verdict(rows, env).sentence(target), "",
-                  f"| algo | demos | n | final normalized, mean [95% CI] | IQM | paper | final return | steps to {target:g} | env steps | wall time |",
-                  "|---|---|---|---|---|---|---|---|---|---|"]
+                  f"| algo | demos | n | final normalized, mean [95% CI] | IQM | last {LAST_EVALS} | paper | final return | "
+                  f"steps to {target:g} | env steps | wall time |",
+                  "|---|---|---|---|---|---|---|---|---|---|---|"]
         for r in env_rows:
             s = r.series
             paper = paper_number(s.env, s.algo, s.num_demos) if not s.variant else None
             incomplete = f" ({r.incomplete} not finished)" if r.incomplete else ""
             lines.append(f"| {s.label}{' (control)' if s.is_control else ''} | {s.num_demos} | {fmt_runs(s)}{incomplete} | "
-                         f"{fmt_interval(r.final)} | {_fmt(r.iqm)} | {paper.label() if paper else '-'} | "
+                         f"{fmt_interval(r.final)} | {_fmt(r.iqm)} | {_fmt(r.last_evals)} | {paper.label() if paper else '-'} | "
                          f"{_fmt(r.final_return, 1)} | {fmt_steps(r)} | {r.env_steps:,.0f} | {fmt_duration(r.wall_time_s)} |")
         lines.append("")
     if any(len({x.seed for x in r.series.runs}) < len(r.series.runs) for r in rows):
