@@ -39,6 +39,11 @@ def test_toml_round_trip(tmp_path):
     ({"ppo": {"minibatches": 3}}, "must divide the batch"),
     ({"env": {"frame_height": 8}}, "at least 16 pixels"),
     ({"env": {"camera": {"lookat": [0.0, 1.0]}}}, "must have 3 items"),
+    ({"algo": "gaifo", "observer": {"joint_weight": 0.5}}, "'observer.joint_weight' trains a state observer"),
+    ({"observer": {"joint_weight": 0.5}, "discriminator": {"absorbing_state": True}},
+     "'observer.joint_weight' cannot be combined with discriminator.absorbing_state"),
+    ({"algo": "tcn", "discriminator": {"absorbing_state": True}},
+     "'discriminator.absorbing_state' needs a discriminator over states (gaifo, vgaifo-so, control-untrained-d), not tcn"),
 ])
 def test_bad_keys_and_types_are_refused_with_the_key_named(table, phrase):
     with pytest.raises(ConfigError, match=phrase.replace("(", r"\(").replace(")", r"\)")):

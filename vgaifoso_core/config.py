@@ -21,6 +21,9 @@ ALGORITHMS = ("vgaifo-so", "gaifo", "vgaifo", "tcn", "control-constant", "contro
 VISUAL_ALGORITHMS = ("vgaifo-so", "vgaifo", "tcn", "control-untrained-d")
 """Algorithms that need rendered frames from the imitator's rollouts."""
 
+STATE_DISCRIMINATOR_ALGORITHMS = ("gaifo", "vgaifo-so", "control-untrained-d")
+"""Algorithms whose discriminator reads state transitions (true or observed): the absorbing state's home."""
+
 
 class ConfigError(ValueError):
     """A configuration that cannot be used; the message names the key and the fix."""
@@ -335,6 +338,14 @@ def validate(cfg: TrainConfig) -> None:
         (cfg.discriminator.batch_size >= 1, "discriminator.batch_size", "must be positive"),
         (cfg.discriminator.gradient_penalty >= 0, "discriminator.gradient_penalty", "must be >= 0"),
         (cfg.tcn.negative_gap > cfg.tcn.positive_window, "tcn.negative_gap", "must exceed tcn.positive_window"),
+        # Options that only some algorithms have, refused here so that a sweep fails at its plan, not mid-way.
+        (cfg.observer.joint_weight == 0 or not cfg.discriminator.absorbing_state, "observer.joint_weight",
+         "cannot be combined with discriminator.absorbing_state; turn one off"),
+        (cfg.observer.joint_weight == 0 or cfg.algo == "vgaifo-so", "observer.joint_weight",
+         f"trains a state observer with its discriminator (vgaifo-so), not {cfg.algo}; set it to 0 for this algorithm"),
+        (not cfg.discriminator.absorbing_state or cfg.algo in STATE_DISCRIMINATOR_ALGORITHMS, "discriminator.absorbing_state",
+         f"needs a discriminator over states ({', '.join(STATE_DISCRIMINATOR_ALGORITHMS)}), not {cfg.algo}; "
+         "turn it off for this algorithm"),
     ]
     for ok, key, why in checks:
         if not ok:

@@ -374,14 +374,6 @@ def make_reward_model(cfg: TrainConfig, state_dim: int, demo: DemoVideo, replay:
     """The reward model of `cfg.algo`. `expert_states` feeds GAIfO's D, and the observer analysis only.
     `observer` replaces the in-process observer (the distributed runtime passes a remote one)."""
     time_limit = env_time_limit(cfg.env.id) if cfg.discriminator.absorbing_state else None
-    if cfg.observer.joint_weight > 0 and cfg.discriminator.absorbing_state:
-        raise ValueError("observer.joint_weight and discriminator.absorbing_state cannot be combined; turn one off")
-    if cfg.observer.joint_weight > 0 and cfg.algo != "vgaifo-so":
-        raise ValueError(f"observer.joint_weight trains a state observer with its discriminator (vgaifo-so), "
-                         f"not {cfg.algo}; set it to 0 for this algorithm")
-    if cfg.discriminator.absorbing_state and cfg.algo not in ("gaifo", *OBSERVER_ALGOS):
-        raise ValueError(f"discriminator.absorbing_state needs a discriminator over states (gaifo, vgaifo-so), "
-                         f"not {cfg.algo}; turn it off for this algorithm")
     if cfg.algo == "control-constant":
         return ConstantReward()
     if cfg.algo == "gaifo":
