@@ -191,3 +191,5 @@ def test_last_evaluations_mean_by_hand():
     assert run.last_mean_normalized(5) == pytest.approx((0.2 + 1.0 + 0.3 + 0.6 + 0.4) / 5)
     assert run.last_mean_normalized(50) == pytest.approx(sum(scores) / 7)
     assert RunRecord(Path("r"), tiny_config("gaifo"), ({"iteration": 1, "env_steps": 256},), None).last_mean_normalized(5) is None
+    stopped = RunRecord(Path("r"), tiny_config("gaifo"), rows, {"stopped_early": True})  # stopped at its target
+    assert stopped.final_normalized == 0.4 and stopped.last_mean_normalized(5) is None

@@ -95,9 +95,12 @@ class RunRecord:
 
     def last_mean_normalized(self, k: int) -> float | None:
         """Mean normalized return of the last k evaluations (fewer if the run has fewer): steadier than
-        the final one where a policy's score swings from evaluation to evaluation (Hopper)."""
+        the final one where a policy's score swings from evaluation to evaluation (Hopper). None for a
+        run stopped at its target: its last evaluations are the climb, not where it settled."""
         evals = self.evals[-k:]
-        return float(np.mean([r["normalized_return"] for r in evals])) if evals else None
+        if not evals or (self.summary or {}).get("stopped_early"):
+            return None
+        return float(np.mean([r["normalized_return"] for r in evals]))
 
     @property
     def final_return(self) -> float | None:
@@ -369,7 +372,7 @@ def results_markdown(rows: Sequence[TableRow], notes: Sequence[str], figures: di
         "Normalized return: 0 = uniform random actions, 1 = the demonstrations' mean return (true env reward, "
         "deterministic policy). *Final* is each run's last evaluation; mean with a 95% Student-t interval and the "
         f"IQM (interquartile mean) over runs; n = runs (seeds). *Last {LAST_EVALS}*: each run's mean over its last "
-        f"{LAST_EVALS} evaluations, averaged over runs. *Paper*: the authors' poster as copied in DESIGN.md "
+        f"{LAST_EVALS} evaluations, averaged over the runs that did not stop early at a target. *Paper*: the authors' poster as copied in DESIGN.md "
         f"section 4 (`-v2` envs, {PAPER_ENV_STEPS / 1e6:g}M env steps, {PAPER_NUM_DEMOS} demos, read off plots), so only "
         f"rows with {PAPER_NUM_DEMOS} demos have one. *Steps to {target:g}*: mean env steps to the first evaluation at "
         f"or above {target:g}, over the runs that reached it (reached/runs).",
