@@ -19,6 +19,7 @@ from .config import ConfigError, EnvConfig, TrainConfig
 from .demos import DemoError, StatesPurpose, load_demo_video, load_expert_states, save_demos, states_path_for
 from .divergence import TrainingDiverged
 from .paths import REPO_ROOT, cache_dir, safe_name
+from .sweep_spec import RUN_FILE, run_engine
 
 EXPERT_CONFIGS = REPO_ROOT / "configs" / "experts"
 DEFAULT_DEMO_EPISODES = 20  # the paper's largest demo count, so 1/5/10/20 all come from one recording
@@ -111,7 +112,6 @@ def default_demos(env_cfg: EnvConfig) -> Path:
 # -- train / eval --------------------------------------------------------------------------------
 
 
-RUN_FILE = "run.json"  # what a run folder needs to be resumed: where its demos are, which engine ran it
 CHECKPOINT_KEYS = ("config", "iteration", "wall_time_s", "engine")  # what `ImitationTrainer.restore` reads
 
 
@@ -125,7 +125,7 @@ def resumed_engine(args: argparse.Namespace) -> str | None:
     (cmd_train then says what is wrong with the folder)."""
     resume = getattr(args, "resume", None)
     try:
-        return json.loads((Path(resume) / RUN_FILE).read_text()).get("engine") if resume else None
+        return run_engine(Path(resume)) if resume else None
     except (OSError, ValueError, AttributeError):
         return None
 

@@ -60,7 +60,7 @@ SUMMARY_FILE = "summary.json"  # the trainer's names (vgaifoso_core.trainer); re
 CHECKPOINT_FILE = "checkpoint.pt"
 METRICS_FILE = "metrics.jsonl"
 CONFIG_FILE = "config.toml"
-RUN_FILE = "run.json"
+RUN_FILE = "run.json"  # what a run folder needs to be resumed: where its demos are, which engine ran it
 SWEEP_CONFIG_FILE = "sweep_config.toml"
 """The config the sweep asked for, written into the run folder and passed to `vgaifoso train --config`."""
 LOG_FILE = "train.log"
@@ -401,10 +401,16 @@ def plan_runs(spec: SweepSpec) -> list[PlannedRun]:
         if status in (RunStatus.COMPLETE, RunStatus.INTERRUPTED):
             saved = _saved_config(run_dir)
             changes = tuple(config_differences(saved, cfg)) if saved is not None else ("config.toml unreadable",)
-        if status is RunStatus.INTERRUPTED and (run_dir / RUN_FILE).is_file():
-            engine = json.loads((run_dir / RUN_FILE).read_text()).get("engine")
+        if status is RunStatus.INTERRUPTED:
+            engine = run_engine(run_dir)
         planned.append(PlannedRun(env, algo, k, seed, run_dir, cfg, spec.demos.get(env), status, engine, changes))
     return planned
+
+
+def run_engine(run_dir: Path) -> str | None:
+    """The engine ("serial" or "ray") that `vgaifoso train` recorded in a run folder; None without run.json."""
+    path = run_dir / RUN_FILE
+    return json.loads(path.read_text()).get("engine") if path.is_file() else None
 
 
 def move_aside_partial(run_dir: Path) -> Path:
