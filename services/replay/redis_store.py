@@ -231,7 +231,8 @@ class RedisStore(ReplayStore):
         One writer per worker id (a restarted worker continues the dead one's seq), so no other put
         can store this worker's seqs between the two round trips."""
         workers = sorted({rec.worker_id for rec in records})
-        names = [self._record_prefix + self._member(rec.key) for rec in records]
+        members = [self._member(rec.key) for rec in records]
+        names = [self._record_prefix + member for member in members]
         pipe = self._client.pipeline(transaction=False)
         pipe.hget(self._keys[4], "signature")
         pipe.hmget(self._keys[1], [str(w) for w in workers])
@@ -247,20 +248,18 @@ class RedisStore(ReplayStore):
             raise ValueError(f"store holds {held.decode()} records, batch has {sig}")
         last = {w: -1 if v is None else int(v) for w, v in zip(workers, latest)}
         fresh = []
-        for rec, blob, found in zip(records, blobs, exists):
+        for rec, member, blob, found in zip(records, members, blobs, exists):
             if rec.seq <= last[rec.worker_id]:
                 continue  # stored by an earlier try of this put
             if found:
-                raise ValueError(f"record {self._member(rec.key)} already stored with another seq: "
-                                 "episode ids must be unique")
+                raise ValueError(f"record {member} already stored with another seq: episode ids must be unique")
             last[rec.worker_id] = rec.seq
-            fresh.append((rec, blob))
+            fresh.append((rec, member, blob))
         pipe = self._client.pipeline(transaction=True)
         args: list[Any] = [self.capacity, max(len(fresh), 1024), sig, self._record_prefix]
         if fresh:
             rows: list[str] = []
-            for rec, blob in fresh:
-                member = self._member(rec.key)
+            for rec, member, blob in fresh:
                 # A SET per record, not one MSET: hiredis packs a command of many large arguments
                 # several times slower than the same bytes as separate commands.
                 pipe.set(self._record_prefix + member, blob)
