@@ -469,9 +469,8 @@ def _label_n(s: Series, n_max: int) -> str:
     return f"{s.label} (n={n_max})"
 
 
-def plot_learning_curves(series: Sequence[Series], out: Path, colors: dict[str, str] | None = None) -> str | None:
+def plot_learning_curves(series: Sequence[Series], out: Path, colors: dict[str, str]) -> str | None:
     """Average true return vs env steps, per env; returns why it was not drawn, or None."""
-    colors = colors or palette(series)
     envs = list(dict.fromkeys(s.env for s in series))
     if not envs:
         return "no runs"
@@ -516,9 +515,8 @@ def _save(fig, out: Path, title: str) -> None:
     _pyplot().close(fig)
 
 
-def plot_demo_count(rows: Sequence[TableRow], out: Path, colors: dict[str, str] | None = None) -> str | None:
+def plot_demo_count(rows: Sequence[TableRow], out: Path, colors: dict[str, str]) -> str | None:
     """Final normalized return vs number of demos, bars per algorithm, per env."""
-    colors = colors or palette([r.series for r in rows])
     envs = list(dict.fromkeys(r.series.env for r in rows if r.final is not None))
     if not envs:
         return "no run has an evaluation yet"
@@ -548,9 +546,8 @@ def plot_demo_count(rows: Sequence[TableRow], out: Path, colors: dict[str, str] 
     return None
 
 
-def plot_observer(series: Sequence[Series], out: Path, colors: dict[str, str] | None = None) -> str | None:
+def plot_observer(series: Sequence[Series], out: Path, colors: dict[str, str]) -> str | None:
     """The observer's L2 error on the expert's states vs observer update (iteration), per env."""
-    colors = colors or palette(series)
     with_data = [s for s in series if any(r.observer_curve().x for r in s.runs)]
     envs = list(dict.fromkeys(s.env for s in with_data))
     if not envs:
