@@ -67,3 +67,26 @@ def test_paired_replay_keeps_states_beside_frames():
     assert replay.states(np.array([j, i])).tolist() == [[3.0, 4.0], [1.0, 2.0]]
     rng = np.random.default_rng(0)
     assert set(replay.sample_indices(50, rng).tolist()) == {i, j}
+
+
+def test_frames_handed_over_read_only_become_tensors_without_aliasing_them():
+    """Ray hands arrays over read-only; the tensor must not share that memory (torch would warn that a write
+    is undefined), while a writable array is still shared, not copied."""
+    import warnings
+
+    import torch
+
+    from vgaifoso_core.networks import frames_to_tensor, numpy_to_tensor
+
+    frames = np.arange(2 * 4 * 4 * 3, dtype=np.uint8).reshape(2, 4, 4, 3)
+    frames.flags.writeable = False
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # torch's "not writable" warning would fail here
+        x = frames_to_tensor(frames, torch.device("cpu"))
+        held = numpy_to_tensor(frames)
+    assert x.shape == (2, 3, 4, 4) and float(x[1, 2, 3, 3]) == pytest.approx(frames[1, 3, 3, 2] / 255.0)
+    held[0, 0, 0, 0] = 200
+    assert frames[0, 0, 0, 0] == 0  # a copy: the read-only source is untouched
+    writable = np.zeros(3, np.float32)
+    numpy_to_tensor(writable)[1] = 5.0
+    assert writable.tolist() == [0.0, 5.0, 0.0]  # shared, as torch.as_tensor does

@@ -54,9 +54,18 @@ class ActorCritic(nn.Module):
         return dist.log_prob(actions).sum(-1), dist.entropy().sum(-1), self.value(obs)
 
 
+def numpy_to_tensor(array: np.ndarray, device: torch.device | None = None, dtype: torch.dtype | None = None) -> torch.Tensor:
+    """`torch.as_tensor` that never aliases read-only memory. Ray hands arrays over read-only, straight from
+    its object store; a tensor sharing them could be written in place, which torch warns is undefined.
+    Those arrays are copied once (a batch is small next to the network's work); writable ones are shared."""
+    if not array.flags.writeable:
+        array = np.array(array)
+    return torch.as_tensor(array, dtype=dtype, device=device)
+
+
 def frames_to_tensor(frames: np.ndarray, device: torch.device) -> torch.Tensor:
     """uint8 [B, H, W, C] -> float [B, C, H, W] in [0, 1], channels-last in memory."""
-    x = torch.from_numpy(np.ascontiguousarray(frames)).to(device, non_blocking=True)
+    x = numpy_to_tensor(np.ascontiguousarray(frames)).to(device, non_blocking=True)
     return x.permute(0, 3, 1, 2).float().div_(255.0).contiguous(memory_format=torch.channels_last)
 
 

@@ -15,7 +15,7 @@ import torch
 from .config import PPOConfig
 from .losses import ppo_policy_loss, ppo_value_loss
 from .divergence import check_finite, undo_on_divergence
-from .networks import ActorCritic
+from .networks import ActorCritic, numpy_to_tensor
 from .normalization import ReturnScaler, RunningMeanStd
 from .returns import absorbing_value, gae
 
@@ -139,7 +139,7 @@ class PPOLearner:
                                   terminal_value)
 
         dev = self.device
-        flat = lambda a: torch.as_tensor(a.reshape(t_len * n_envs, *a.shape[2:]), dtype=torch.float32, device=dev)  # noqa: E731
+        flat = lambda a: numpy_to_tensor(a.reshape(t_len * n_envs, *a.shape[2:]), dev, torch.float32)  # noqa: E731
         obs = self.policy.normalize(batch.states.reshape(t_len * n_envs, -1))
         actions, old_logp, old_values = flat(batch.actions), flat(batch.log_probs), flat(batch.values)
         adv_all, targets_all = flat(advantages), flat(targets)
