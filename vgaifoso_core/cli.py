@@ -6,6 +6,7 @@ Every user error ends in one line on stderr naming the problem and the fix, and 
 from __future__ import annotations
 
 import argparse
+import faulthandler
 import hashlib
 import json
 import sys
@@ -304,6 +305,9 @@ def resolve_config(args: argparse.Namespace) -> TrainConfig:
 
 def main(argv: list[str] | None = None, build=build_parser) -> int:
     args = build().parse_args(argv)
+    # a crash in native code (MuJoCo's GL, torch, Ray's core worker) then leaves each thread's Python stack
+    # on stderr, where a bare "Segmentation fault" would say nothing of which library died
+    faulthandler.enable()
     try:
         return args.func(args)
     except (ConfigError, DemoError, CheckpointError, FileNotFoundError, ValueError) as exc:
