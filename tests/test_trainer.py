@@ -13,6 +13,7 @@ from conftest import tiny_config
 from vgaifoso_core.checkpoint import load_checkpoint
 from vgaifoso_core.config import ALGORITHMS
 from vgaifoso_core.demos import ExpertStates, StatesPurpose, load_demo_video, load_expert_states
+from vgaifoso_core.sweep_spec import RunStatus, run_status
 from vgaifoso_core.trainer import METRICS_FILE, ImitationTrainer, load_run_policy
 
 
@@ -158,3 +159,20 @@ def test_learner_throughput_by_hand():
     })
     # no PPO update in a warm-up iteration, no discriminator for the constant control: no throughput
     assert learner_throughput(cfg, {"time_ppo_s": 4.0, "time_reward_model_update_s": 0.1}) == {}
+
+
+def test_a_finished_run_trained_on_is_not_complete_until_it_finishes_again(ip_demos, tmp_path):
+    """`--resume RUN --total-steps N` on a finished run: stopped on the way, the folder must read as
+    interrupted (a sweep resumes it), not complete with the old summary."""
+    make_trainer("gaifo", ip_demos, tmp_path, total_steps=512).run()
+    assert run_status(tmp_path) is RunStatus.COMPLETE
+
+    def stop(_metrics: dict) -> None:
+        raise KeyboardInterrupt
+
+    longer = make_trainer("gaifo", ip_demos, tmp_path, total_steps=2048)
+    longer.restore(load_checkpoint(tmp_path / "checkpoint.pt"))
+    longer.listeners.append(stop)
+    with pytest.raises(KeyboardInterrupt):
+        longer.run()
+    assert run_status(tmp_path) is RunStatus.INTERRUPTED

@@ -234,6 +234,9 @@ class ImitationTrainer:
         cfg = self.cfg
         self.out_dir.mkdir(parents=True, exist_ok=True)
         (self.out_dir / CONFIG_FILE).write_text(config_mod.to_toml(cfg))
+        # A run trained on (--resume --total-steps) is running again: complete only when this finishes, so that
+        # a sweep resumes it, and a report does not count it finished, should it stop on the way.
+        (self.out_dir / SUMMARY_FILE).unlink(missing_ok=True)
         self.log(f"{cfg.algo} on {cfg.env.id}: {cfg.num_iterations} iterations of {cfg.batch_steps} steps, "
                  f"{self.demo.num_episodes} demos (return {self.info.demonstrator_return:.1f}, random "
                  f"{self.info.random_return:.1f}), device {self.device}, out {self.out_dir}")
