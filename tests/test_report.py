@@ -16,7 +16,7 @@ from conftest import tiny_config
 from vgaifoso_core.cli import main as core_main
 from vgaifoso_core.demos import StatesPurpose, load_demo_video, load_expert_states
 from vgaifoso_core.paper_numbers import env_family, paper_number
-from vgaifoso_core.report import (CURVES_FILE, DEMO_COUNT_FILE, OBSERVER_FILE, RESULTS_FILE, Series, find_runs,
+from vgaifoso_core.report import (CURVES_FILE, DEMO_COUNT_FILE, OBSERVER_FILE, RESULTS_FILE, RunRecord, Series, find_runs,
                                   group_runs, make_report, results_markdown, table_row)
 from vgaifoso_core.trainer import ImitationTrainer
 
@@ -180,8 +180,6 @@ def test_palette_gives_each_variant_its_own_color_and_algorithms_theirs():
 
 
 def test_last_evaluations_mean_by_hand():
-    from vgaifoso_core.report import RunRecord
-
     scores = [0.1, 0.9, 0.2, 1.0, 0.3, 0.6, 0.4]  # a swinging policy: the final score alone says 0.4
     rows = tuple(row for i, x in enumerate(scores)  # an evaluation every other iteration
                  for row in ({"iteration": 2 * i + 1, "env_steps": 512 * i + 256, "normalized_return": x},
@@ -193,3 +191,21 @@ def test_last_evaluations_mean_by_hand():
     assert RunRecord(Path("r"), tiny_config("gaifo"), ({"iteration": 1, "env_steps": 256},), None).last_mean_normalized(5) is None
     stopped = RunRecord(Path("r"), tiny_config("gaifo"), rows, {"stopped_early": True})  # stopped at its target
     assert stopped.final_normalized == 0.4 and stopped.last_mean_normalized(5) is None
+
+
+def test_runs_that_differ_only_in_their_step_budget_share_a_row_unless_a_seed_repeats():
+    """A run stopped at its target and one trained on to a larger budget are one experiment over seeds; the
+    same seed under two budgets is two experiments, and stays in two rows labelled by the budget."""
+    base = tiny_config("gaifo")
+    run = lambda name, seed, steps, **kw: RunRecord(Path(name), replace(base, seed=seed, total_steps=steps, **kw), (),  # noqa: E731
+                                                 {"wall_time_s": 60.0})
+    shared = group_runs([run("a", 0, 300_000), run("b", 1, 1_000_000), run("c", 2, 300_000)])
+    assert [(s.label, [r.seed for r in s.runs], s.budgets) for s in shared] == [("gaifo", [0, 1, 2], [300_000, 1_000_000])]
+    apart = group_runs([run("a", 0, 300_000), run("a-1M", 0, 1_000_000), run("b", 1, 300_000)])
+    assert sorted((s.label, [r.seed for r in s.runs]) for s in apart) == [
+        ("gaifo [total_steps=1000000]", [0]), ("gaifo [total_steps=300000]", [0, 1])]
+    gp = replace(base.discriminator, gradient_penalty=10.0)  # another variant still gets its own row
+    mixed = group_runs([run("a", 0, 300_000), run("gp", 1, 1_000_000, discriminator=gp)])
+    assert sorted(s.label for s in mixed) == ["gaifo", "gaifo [discriminator.gradient_penalty=10.0]"]
+    text = results_markdown([table_row(s, 0.95) for s in shared], [], {}, 0.95, ["runs"])
+    assert "gaifo on InvertedPendulum-v5: its runs had step budgets of 300,000 and 1,000,000 env steps" in text

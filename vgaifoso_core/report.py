@@ -47,6 +47,9 @@ LAST_EVALS = 5  # the table's steadier score: each run's mean over its last 5 ev
 VARIANT_IGNORED_KEYS = ("seed", "eval_every", "eval_episodes", "checkpoint_every", "stop_at_normalized_return",
                         "device", "torch_threads", "expert_algo")
 VARIANT_IGNORED_PREFIXES = ("sac.",)
+# A run's step budget. Runs that differ only in it are one experiment: some stopped early at the target,
+# some were trained on with `--resume --total-steps`. They share a row unless a seed would be there twice.
+BUDGET_KEY = "total_steps"
 
 _COLORS = dict(zip(ALGORITHMS, ("tab:red", "tab:blue", "tab:green", "tab:purple", "tab:grey", "tab:brown")))
 
@@ -201,6 +204,11 @@ class Series:
     def is_control(self) -> bool:
         return self.algo in CONTROLS
 
+    @property
+    def budgets(self) -> list[int]:
+        """The runs' step budgets (total_steps): more than one where runs with other budgets share the row."""
+        return sorted({r.config.total_steps for r in self.runs})
+
     def finals(self) -> list[float]:
         return [r.final_normalized for r in self.runs if r.final_normalized is not None]
 
@@ -209,6 +217,22 @@ def _variant_keys(cfg: TrainConfig) -> dict:
     flat = flatten(config_mod.to_dict(cfg))
     return {k: v for k, v in flat.items()
             if k not in VARIANT_IGNORED_KEYS and not k.startswith(VARIANT_IGNORED_PREFIXES)}
+
+
+def _variants(keyed: Sequence[tuple[dict, RunRecord]], ignore: Sequence[str]) -> dict[str, list[RunRecord]]:
+    """Runs by config variant: labelled by the keys (less `ignore`) that differ among them, where a run is
+    off the defaults; the plain runs get the empty label."""
+    differing = sorted({key for a, _ in keyed for b, _ in keyed for key in set(a) | set(b)
+                        if key not in ignore and a.get(key) != b.get(key)})
+    defaults = _variant_keys(TrainConfig())
+    variants: dict[str, list[RunRecord]] = defaultdict(list)
+    for keys, r in keyed:
+        variants[", ".join(f"{key}={keys.get(key)}" for key in differing if keys.get(key) != defaults.get(key))].append(r)
+    return variants
+
+
+def _series(env: str, algo: str, num_demos: int, variant: str, runs: Sequence[RunRecord]) -> Series:
+    return Series(env, algo, num_demos, variant, tuple(sorted(runs, key=lambda r: (r.seed, str(r.path)))))
 
 
 def group_runs(records: Sequence[RunRecord]) -> list[Series]:
@@ -221,17 +245,14 @@ def group_runs(records: Sequence[RunRecord]) -> list[Series]:
         env_order.setdefault(r.env, None)
     out = []
     for (env, algo, k), runs in groups.items():
-        keyed = [(_variant_keys(r.config), r) for r in runs]
-        differing = sorted({key for a, _ in keyed for b, _ in keyed for key in set(a) | set(b) if a.get(key) != b.get(key)})
-        defaults = _variant_keys(TrainConfig())
-        variants: dict[str, list[RunRecord]] = defaultdict(list)
-        for keys, r in keyed:
-            # Labelled by the differing keys where this run is off the defaults: the plain runs keep the bare name.
-            label = ", ".join(f"{key}={keys.get(key)}" for key in differing if keys.get(key) != defaults.get(key))
-            variants[label].append(r)
-        for label, members in variants.items():
-            members.sort(key=lambda r: (r.seed, str(r.path)))
-            out.append(Series(env, algo, k, label, tuple(members)))
+        for label, members in _variants([(_variant_keys(r.config), r) for r in runs], ignore=(BUDGET_KEY,)).items():
+            if len({r.seed for r in members}) < len(members):  # one seed under two budgets: those are apart
+                split = _variants([(_variant_keys(r.config), r) for r in members], ignore=())
+                if len(split) > 1:
+                    for budget, same in split.items():
+                        out.append(_series(env, algo, k, ", ".join(filter(None, (label, budget))), same))
+                    continue
+            out.append(_series(env, algo, k, label, members))
     algo_rank = {a: i for i, a in enumerate(ALGORITHMS)}
     env_rank = {e: i for i, e in enumerate(env_order)}
     out.sort(key=lambda s: (env_rank[s.env], algo_rank.get(s.algo, len(ALGORITHMS)), s.algo, s.num_demos, s.variant))
@@ -398,6 +419,9 @@ def results_markdown(rows: Sequence[TableRow], notes: Sequence[str], figures: di
                          f"{fmt_interval(r.final)} | {_fmt(r.iqm)} | {_fmt(r.last_evals)} | {paper.label() if paper else '-'} | "
                          f"{_fmt(r.final_return, 1)} | {fmt_steps(r)} | {r.env_steps:,.0f} | {fmt_duration(r.wall_time_s)} |")
         lines.append("")
+    notes = [*notes, *(f"{r.series.label} on {r.series.env}: its runs had step budgets of "
+                       f"{' and '.join(f'{b:,}' for b in r.series.budgets)} env steps; each ran to the target or to its "
+                       "budget, and *env steps* is their mean." for r in rows if len(r.series.budgets) > 1)]
     if any(len({x.seed for x in r.series.runs}) < len(r.series.runs) for r in rows):
         notes = [*notes, "†: several folders hold the same seed; each counts as a run in n and in the statistics."]
     if notes:
