@@ -100,3 +100,16 @@ def test_train_refuses_demos_of_another_frame_size(tmp_path, ip_demos):
     proc = vgaifoso("train", "--algo", "vgaifo-so", "--env", "InvertedPendulum-v5", "--demos", str(small),
                     "--out", str(tmp_path / "y"), check=False)
     assert proc.returncode == 2 and "32x32" in proc.stderr and "64x64" in proc.stderr
+
+
+def test_a_native_crash_after_the_command_started_prints_the_python_stack():
+    """The CLI turns faulthandler on: a segfault in native code (here a read of address 0) leaves the Python
+    stack on stderr, not a bare "Segmentation fault"."""
+    crash = ("import ctypes, sys\n"
+             "from vgaifoso_core.cli import main\n"
+             "try:\n    main(['--help'])\nexcept SystemExit:\n    pass\n"
+             "def read_null():\n    ctypes.string_at(0)\n"
+             "read_null()\n")
+    done = subprocess.run([sys.executable, "-c", crash], capture_output=True, text=True, timeout=120)
+    assert done.returncode != 0
+    assert "Fatal Python error: Segmentation fault" in done.stderr and "read_null" in done.stderr, done.stderr[-2000:]

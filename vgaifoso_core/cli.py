@@ -8,6 +8,7 @@ from __future__ import annotations
 import argparse
 import faulthandler
 import hashlib
+import io
 import json
 import sys
 import time
@@ -303,11 +304,18 @@ def resolve_config(args: argparse.Namespace) -> TrainConfig:
     return _with_overrides(_load_config(args.config), args)
 
 
+def _enable_faulthandler() -> None:
+    """A crash in native code (MuJoCo's GL, torch, Ray's core worker) then leaves each thread's Python stack
+    on stderr, where a bare "Segmentation fault" would say nothing of which library died."""
+    try:
+        faulthandler.enable()
+    except (io.UnsupportedOperation, AttributeError, ValueError):
+        pass  # stderr is no file (captured by a caller): there is nowhere to write the stacks
+
+
 def main(argv: list[str] | None = None, build=build_parser) -> int:
+    _enable_faulthandler()
     args = build().parse_args(argv)
-    # a crash in native code (MuJoCo's GL, torch, Ray's core worker) then leaves each thread's Python stack
-    # on stderr, where a bare "Segmentation fault" would say nothing of which library died
-    faulthandler.enable()
     try:
         return args.func(args)
     except (ConfigError, DemoError, CheckpointError, FileNotFoundError, ValueError) as exc:
