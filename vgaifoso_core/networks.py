@@ -8,6 +8,7 @@ memory, which made the CNN about 4x faster to train on our CPUs (DESIGN.md secti
 from __future__ import annotations
 
 import math
+import warnings
 
 import numpy as np
 import torch
@@ -64,8 +65,15 @@ def numpy_to_tensor(array: np.ndarray, device: torch.device | None = None, dtype
 
 
 def frames_to_tensor(frames: np.ndarray, device: torch.device) -> torch.Tensor:
-    """uint8 [B, H, W, C] -> float [B, C, H, W] in [0, 1], channels-last in memory."""
-    x = numpy_to_tensor(np.ascontiguousarray(frames)).to(device, non_blocking=True)
+    """uint8 [B, H, W, C] -> float [B, C, H, W] in [0, 1], channels-last in memory.
+
+    Read-only frames (Ray's object store) are not copied: the uint8 view is only read, into a new float
+    tensor. With a copy of each batch (10 MB for 256 stacks), the observer learner's memory grew by a third
+    over the 60 s soak test."""
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message="The given NumPy array is not writable")
+        x = torch.from_numpy(np.ascontiguousarray(frames))
+    x = x.to(device, non_blocking=True)
     return x.permute(0, 3, 1, 2).float().div_(255.0).contiguous(memory_format=torch.channels_last)
 
 
