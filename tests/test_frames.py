@@ -70,8 +70,9 @@ def test_paired_replay_keeps_states_beside_frames():
 
 
 def test_frames_handed_over_read_only_become_tensors_without_aliasing_them():
-    """Ray hands arrays over read-only; the tensor must not share that memory (torch would warn that a write
-    is undefined), while a writable array is still shared, not copied."""
+    """Ray hands arrays over read-only. numpy_to_tensor copies those (a tensor sharing them could be written,
+    which torch warns is undefined) and shares writable ones; frames_to_tensor reads them in place, into a
+    new float tensor, without that warning."""
     import warnings
 
     import torch

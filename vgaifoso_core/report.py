@@ -219,20 +219,23 @@ def _variant_keys(cfg: TrainConfig) -> dict:
             if k not in VARIANT_IGNORED_KEYS and not k.startswith(VARIANT_IGNORED_PREFIXES)}
 
 
-def _variants(keyed: Sequence[tuple[dict, RunRecord]], ignore: Sequence[str]) -> dict[str, list[RunRecord]]:
+Keyed = tuple[dict, RunRecord]  # a run with its variant keys
+
+
+def _variants(keyed: Sequence[Keyed], ignore: Sequence[str]) -> dict[str, list[Keyed]]:
     """Runs by config variant: labelled by the keys (less `ignore`) that differ among them, where a run is
     off the defaults; the plain runs get the empty label."""
     differing = sorted({key for a, _ in keyed for b, _ in keyed for key in set(a) | set(b)
                         if key not in ignore and a.get(key) != b.get(key)})
     defaults = _variant_keys(TrainConfig())
-    variants: dict[str, list[RunRecord]] = defaultdict(list)
+    variants: dict[str, list[Keyed]] = defaultdict(list)
     for keys, r in keyed:
-        variants[", ".join(f"{key}={keys.get(key)}" for key in differing if keys.get(key) != defaults.get(key))].append(r)
+        variants[", ".join(f"{key}={keys.get(key)}" for key in differing if keys.get(key) != defaults.get(key))].append((keys, r))
     return variants
 
 
-def _series(env: str, algo: str, num_demos: int, variant: str, runs: Sequence[RunRecord]) -> Series:
-    return Series(env, algo, num_demos, variant, tuple(sorted(runs, key=lambda r: (r.seed, str(r.path)))))
+def _series(env: str, algo: str, num_demos: int, variant: str, keyed: Sequence[Keyed]) -> Series:
+    return Series(env, algo, num_demos, variant, tuple(sorted((r for _, r in keyed), key=lambda r: (r.seed, str(r.path)))))
 
 
 def group_runs(records: Sequence[RunRecord]) -> list[Series]:
@@ -246,8 +249,8 @@ def group_runs(records: Sequence[RunRecord]) -> list[Series]:
     out = []
     for (env, algo, k), runs in groups.items():
         for label, members in _variants([(_variant_keys(r.config), r) for r in runs], ignore=(BUDGET_KEY,)).items():
-            if len({r.seed for r in members}) < len(members):  # one seed under two budgets: those are apart
-                split = _variants([(_variant_keys(r.config), r) for r in members], ignore=())
+            if len({r.seed for _, r in members}) < len(members):  # one seed under two budgets: those are apart
+                split = _variants(members, ignore=())
                 if len(split) > 1:
                     for budget, same in split.items():
                         out.append(_series(env, algo, k, ", ".join(filter(None, (label, budget))), same))
