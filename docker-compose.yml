@@ -40,12 +40,14 @@ services:
     # The password comes from the environment (REDIS_PASSWORD below, from .env), expanded by the
     # container's shell when Redis starts; redis-cli in the healthcheck reads it from REDISCLI_AUTH.
     # noeviction: a full store refuses writes loudly instead of dropping records the learners need.
+    # appendfsync always: a record is on disk before Redis acknowledges it (everysec can lose up to
+    # 2 s of acknowledged records, even to a crash of Redis alone; see docs/deployment.md).
     command:
       - sh
       - -c
       - >-
         exec redis-server --requirepass "$$REDIS_PASSWORD"
-        --appendonly yes --appendfsync everysec --save ''
+        --appendonly yes --appendfsync always --save ''
         --maxmemory "$$REDIS_MAXMEMORY" --maxmemory-policy noeviction
     environment:
       REDIS_PASSWORD: ${REDIS_PASSWORD:?set REDIS_PASSWORD in .env (see .env.example)}

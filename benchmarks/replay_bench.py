@@ -10,8 +10,13 @@ Each repeat measures, back to back on one private redis-server (or --redis URL):
 and the embedded store's put and sample for reference. Repeats alternate, medians are reported
 (these machines are noisy), and the ratios are of medians from the same run.
 
+With --aof, it measures instead what durability costs: RedisStore.put on servers with an append-only
+file fsynced every second (which can lose acknowledged writes, see docs/deployment.md) and fsynced
+before each reply (`appendfsync always`, which cannot), alternating, against a server without one.
+
     python benchmarks/replay_bench.py                     # 4096 records, 5 repeats
     python benchmarks/replay_bench.py --records 20000 --json
+    python benchmarks/replay_bench.py --aof
 """
 
 from __future__ import annotations
@@ -53,8 +58,9 @@ def make_records(run_id: str, count: int, size: int, workers: int = 4, episode_l
 
 
 @contextmanager
-def private_redis() -> Iterator[str]:
-    """A throwaway redis-server like the deployed one (noeviction, no persistence), stopped by its pid."""
+def private_redis(appendfsync: str | None = None) -> Iterator[str]:
+    """A throwaway redis-server like the deployed one (noeviction), stopped by its pid; it persists
+    nothing unless `appendfsync` ("everysec", "always") turns its append-only file on."""
     binary = shutil.which("redis-server")
     if binary is None:
         raise SystemExit("redis-server not found: install it (apt-get install redis-server) or pass --redis URL")
@@ -65,7 +71,8 @@ def private_redis() -> Iterator[str]:
     with tempfile.TemporaryDirectory() as directory:
         proc = subprocess.Popen(
             [binary, "--port", str(port), "--bind", "127.0.0.1", "--requirepass", password, "--maxmemory", "2gb",
-             "--maxmemory-policy", "noeviction", "--save", "", "--appendonly", "no", "--dir", directory],
+             "--maxmemory-policy", "noeviction", "--save", "", "--dir", directory,
+             *(["--appendonly", "no"] if appendfsync is None else ["--appendonly", "yes", "--appendfsync", appendfsync])],
             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
         )
         try:
@@ -154,6 +161,24 @@ class Bench:
         return out
 
 
+AOF_MODES = (None, "everysec", "always")
+
+
+def aof_costs(records: list[StepRecord], batch: int, repeats: int) -> dict[str, float]:
+    """Median put records/s per append-only mode, each on its own server, modes alternating."""
+    with private_redis() as off, private_redis("everysec") as everysec, private_redis("always") as always:
+        urls = dict(zip(AOF_MODES, (off, everysec, always)))
+        runs: dict[str | None, list[float]] = {mode: [] for mode in AOF_MODES}
+        for _ in range(repeats):
+            for mode, url in urls.items():
+                bench = Bench(url, records, batch, samples=0, sample_batch=0)
+                value, store = bench.put(url, len(records))
+                runs[mode].append(value)
+                store.clear()
+                store.close()
+    return {f"put_records_per_s_aof_{mode or 'off'}": statistics.median(v) for mode, v in runs.items()}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--redis", help="Redis URL to use instead of a private server (keys 'raw:*' are overwritten)")
@@ -164,9 +189,21 @@ def main() -> None:
     parser.add_argument("--size", type=int, default=64, help="frame height and width")
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--json", action="store_true")
+    parser.add_argument("--aof", action="store_true", help="measure put with and without an append-only file")
     args = parser.parse_args()
 
     records = make_records(f"bench-{secrets.token_hex(4)}", args.records, args.size)
+    if args.aof:
+        med = aof_costs(records, args.batch, args.repeats)
+        ratio = med["put_records_per_s_aof_always"] / med["put_records_per_s_aof_everysec"]
+        if args.json:
+            print(json.dumps({"median": med, "always_over_everysec": ratio, "args": vars(args)}, indent=2))
+            return
+        print(f"{args.records} records, puts of {args.batch}; median of {args.repeats} repeats, modes alternating")
+        for key, value in med.items():
+            print(f"  {key:36} {value:12.0f}")
+        print(f"  appendfsync always / everysec        {ratio:12.2f}")
+        return
     with private_redis() if args.redis is None else nullcontext(args.redis) as url:
         bench = Bench(url, records, args.batch, args.samples, args.sample_batch)
         runs = [bench.repeat() for _ in range(args.repeats)]

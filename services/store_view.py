@@ -92,7 +92,9 @@ class StoreReplayView:
             raise LookupError(
                 f"{len(gone)} records of this iteration are no longer readable in the replay store (e.g. "
                 f"{sorted(gone)[:3]}): evicted, as its capacity is too small for one iteration of all workers "
-                f"(raise observer.fifo_capacity), or corrupt ({self.store.rejected_count} records rejected so far)")
+                f"(raise observer.fifo_capacity), lost by a restart of Redis that had acknowledged them (run it "
+                f"with appendfsync always, see docs/deployment.md), or corrupt ({self.store.rejected_count} "
+                f"records rejected so far)")
         rows = np.empty((len(wanted), stack), dtype=np.int64)
         for i, (ep, t) in enumerate(wanted):
             chain = held_chain(ep, t, stack, held.get)

@@ -96,7 +96,7 @@ def test_redis_is_durable_bounded_and_private(services):
     script = redis["command"][-1]
     assert redis["command"][:2] == ["sh", "-c"] and script.startswith("exec redis-server ")
     flags = shlex.split(script)
-    for flag, value in (("--appendonly", "yes"), ("--appendfsync", "everysec"), ("--maxmemory-policy", "noeviction"),
+    for flag, value in (("--appendonly", "yes"), ("--appendfsync", "always"), ("--maxmemory-policy", "noeviction"),
                         ("--requirepass", "$REDIS_PASSWORD"), ("--maxmemory", "$REDIS_MAXMEMORY")):
         assert flags[flags.index(flag) + 1] == value, flag
     assert redis["environment"]["REDIS_PASSWORD"] == SECRETS["REDIS_PASSWORD"]

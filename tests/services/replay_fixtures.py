@@ -5,7 +5,8 @@ default import mode would put a second module named `conftest` in sys.modules, a
 tests/test_trainer.py imports `tiny_config` from tests/conftest.py by that name.
 
 Each server listens on a free loopback port (never 6379), requires a password, persists nothing
-unless asked, runs with `maxmemory-policy noeviction`, and is stopped by its own pid at the end.
+unless asked (then, like the compose deployment, to an AOF with `appendfsync always`), runs with
+`maxmemory-policy noeviction`, and is stopped by its own pid at the end.
 Synthetic records are in replay_helpers.py.
 """
 
@@ -50,7 +51,7 @@ class RedisServer:
         args = [
             REDIS_SERVER, "--port", str(self.port), "--bind", "127.0.0.1", "--requirepass", self.password,
             "--maxmemory", self.maxmemory, "--maxmemory-policy", "noeviction",
-            "--save", "", "--appendonly", "yes" if self.appendonly else "no",
+            "--save", "", *(["--appendonly", "yes", "--appendfsync", "always"] if self.appendonly else ["--appendonly", "no"]),
             "--dir", str(self.directory), "--logfile", str(self.directory / "redis.log"), "--daemonize", "no",
         ]
         self.proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)

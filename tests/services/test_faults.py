@@ -75,10 +75,11 @@ def test_workers_killed_mid_collection_three_times(ip_demos, tmp_path, local_ray
 
 @pytest.mark.slow
 def test_redis_killed_and_restarted_mid_iteration(ip_demos, tmp_path, local_ray, redis_launcher):
-    """SIGKILL redis-server (AOF, appendfsync everysec) during an iteration and start it again 1 s
-    later: writers and readers reconnect with bounded backoff, the iteration and the run complete,
-    and no record acknowledged before the kill is lost (a killed process loses nothing that reached
-    the OS; AOF's one-second window is for a crash of the machine)."""
+    """SIGKILL redis-server (AOF, appendfsync always, as deployed) during an iteration and start it
+    again 1 s later: writers and readers reconnect with bounded backoff, the iteration and the run
+    complete, and no record acknowledged before the kill is lost. (With everysec this failed once
+    in CI: Redis may hold the AOF write back for up to 2 s while a background fsync runs, and still
+    replies, so a SIGKILL then loses acknowledged records.)"""
     server = redis_launcher.start(appendonly=True)
     runtime = RuntimeOptions(workers=2, envs_per_worker=1, replay=server.url, run_id="redis-restart")
     t = trainer("vgaifo-so", ip_demos, tmp_path, runtime=runtime, total_steps=4 * 256)
