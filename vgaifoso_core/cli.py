@@ -132,6 +132,21 @@ def resumed_engine(args: argparse.Namespace) -> str | None:
         return None
 
 
+def budget_extension_warning(old: TrainConfig, new: TrainConfig, iteration: int) -> str:
+    """What a larger budget does to PPO's annealed learning rate at the resume point. On
+    InvertedDoublePendulum both runs trained on this way fell from 0.4-0.8 to 0.01 within 20
+    iterations of the jump (docs/results/inverted_double_pendulum/notes.md)."""
+    from .ppo import annealed_learning_rate
+
+    base = old.ppo.learning_rate
+    before = annealed_learning_rate(base, iteration / old.num_iterations)
+    after = annealed_learning_rate(base, iteration / new.num_iterations)
+    return (f"warning: PPO's learning rate anneals to the run's end, so the new budget of {new.total_steps} steps "
+            f"moves it at iteration {iteration} from {before:.3g} to {after:.3g} ({after / base:.0%} of its start). "
+            "A policy tuned at the low rate can fall after such a jump; for results comparable with runs trained "
+            "for the larger budget from the start, start a new run with it.")
+
+
 def cmd_train(args: argparse.Namespace, engine_factory=None, listeners=None, engine_kind: str = "serial") -> int:
     """Train (or resume) one run. The services CLI passes the Ray engine and the metrics exporter."""
     from .checkpoint import load_checkpoint
@@ -160,7 +175,10 @@ def cmd_train(args: argparse.Namespace, engine_factory=None, listeners=None, eng
             if args.total_steps < done:
                 raise ValueError(f"--resume {out}: that run has {done} env steps already, more than --total-steps "
                                  f"{args.total_steps}; pass a larger total or drop --total-steps")
-            cfg = replace(cfg, total_steps=args.total_steps)  # PPO's learning rate anneals to the new end
+            extended = replace(cfg, total_steps=args.total_steps)  # PPO's learning rate anneals to the new end
+            if cfg.ppo.anneal_lr and extended.num_iterations != cfg.num_iterations:
+                _log(budget_extension_warning(cfg, extended, int(tree["iteration"])))
+            cfg = extended
         if run["engine"] != engine_kind:
             raise ValueError(f"--resume {out}: that run ran on the {run['engine']} engine, this one is {engine_kind}; "
                              f"resume it {'with --serial' if run['engine'] == 'serial' else 'without --serial'}")

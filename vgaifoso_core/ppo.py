@@ -97,6 +97,11 @@ class PPOBatch:
         return np.logical_or(self.terminated, self.truncated)
 
 
+def annealed_learning_rate(base: float, progress: float) -> float:
+    """PPO's linear annealing: `base` at progress 0, falling to 0 at the run's end (progress 1)."""
+    return base * max(0.0, 1.0 - progress)
+
+
 class PPOLearner:
     """Clipped PPO with GAE, value clipping, advantage normalization and linear lr annealing."""
 
@@ -125,7 +130,7 @@ class PPOLearner:
         t_len, n_envs = rewards.shape
         if cfg.anneal_lr:
             for group in self.optimizer.param_groups:
-                group["lr"] = cfg.learning_rate * max(0.0, 1.0 - progress)
+                group["lr"] = annealed_learning_rate(cfg.learning_rate, progress)
         ended = batch.episode_ended
         scaled = self.return_scaler.scale(rewards, ended) if cfg.normalize_rewards else np.asarray(rewards, np.float64)
         terminal_value = 0.0

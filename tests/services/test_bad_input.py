@@ -360,7 +360,8 @@ def test_bad_input_is_refused_with_one_clear_line(tmp_path, ip_demos, tiny_run, 
 
 def test_resume_with_a_larger_total_trains_the_finished_run_on(tmp_path, tiny_run):
     """The good twin of resume-fewer-steps: a finished 256-step run resumed to 512 continues its
-    counters and its curve (each iteration once) and records the new total in its config. No
+    counters and its curve (each iteration once), records the new total in its config, and warns
+    that PPO's annealed learning rate jumps back up. No
     --serial: a resumed run goes on with the engine it ran on (this one serial, so no Ray starts)."""
     run = tmp_path / "run"
     shutil.copytree(tiny_run, run)
@@ -370,6 +371,8 @@ def test_resume_with_a_larger_total_trains_the_finished_run_on(tmp_path, tiny_ru
     assert [r["iteration"] for r in rows] == [1, 2, 3, 4] and rows[-1]["env_steps"] == 512
     assert json.loads((run / "summary.json").read_text())["env_steps"] == 512
     assert "total_steps = 512" in (run / "config.toml").read_text()
+    # 2 of 2 iterations done, now 2 of 4: the annealed rate jumps from 0 back to half its start, said once
+    assert proc.stderr.count("warning: PPO's learning rate") == 1 and "(50% of its start)" in proc.stderr
 
 
 def test_corrupt_records_in_redis_are_skipped_and_counted_and_the_iteration_goes_on(redis_server, ip_demos):
