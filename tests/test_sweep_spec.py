@@ -215,6 +215,7 @@ def test_the_shipped_specs_load_and_plan():
     ("swimmer_vgaifo_gradient_penalty", lambda c: c.discriminator.gradient_penalty == 10.0 and c.algo == "vgaifo"),
     ("idp_vgaifoso_gradient_penalty", lambda c: c.discriminator.gradient_penalty == 10.0 and c.algo == "vgaifo-so"),
     ("hopper_gaifo_gradient_penalty", lambda c: c.discriminator.gradient_penalty == 10.0 and c.algo == "gaifo"),
+    ("idp_vgaifoso_gradient_penalty_1m", lambda c: c.discriminator.gradient_penalty == 10.0 and c.total_steps == 1_000_000),
 ])
 def test_the_option_specs_turn_their_option_on_for_every_run(name, option):
     plan = plan_runs(load_spec(REPO_ROOT / "configs" / "sweeps" / f"{name}.toml", cwd=REPO_ROOT))
