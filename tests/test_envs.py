@@ -230,6 +230,7 @@ def test_unknown_env_far_from_any_lists_the_mujoco_ids() -> None:
         make_env(EnvConfig(id="NoSuchThing-v0"))
 
 
+@pytest.mark.filterwarnings("ignore:.*out of date:DeprecationWarning")  # gymnasium, on the old id we pass
 def test_registered_but_unusable_ids_are_refused() -> None:
     with pytest.raises(ValueError, match="'CartPole-v1' is not a MuJoCo env"):
         make_env(EnvConfig(id="CartPole-v1"))
