@@ -167,12 +167,12 @@ AOF_MODES = (None, "everysec", "always")
 def aof_costs(records: list[StepRecord], batch: int, repeats: int) -> dict[str, float]:
     """Median put records/s per append-only mode, each on its own server, modes alternating."""
     with private_redis() as off, private_redis("everysec") as everysec, private_redis("always") as always:
-        urls = dict(zip(AOF_MODES, (off, everysec, always)))
+        benches = {mode: Bench(url, records, batch, samples=0, sample_batch=0)
+                   for mode, url in zip(AOF_MODES, (off, everysec, always))}
         runs: dict[str | None, list[float]] = {mode: [] for mode in AOF_MODES}
         for _ in range(repeats):
-            for mode, url in urls.items():
-                bench = Bench(url, records, batch, samples=0, sample_batch=0)
-                value, store = bench.put(url, len(records))
+            for mode, bench in benches.items():
+                value, store = bench.put(bench.url, len(records))
                 runs[mode].append(value)
                 store.clear()
                 store.close()

@@ -134,7 +134,7 @@ def resumed_engine(args: argparse.Namespace) -> str | None:
 
 def budget_extension_warning(old: TrainConfig, new: TrainConfig, iteration: int) -> str:
     """What a larger budget does to PPO's annealed learning rate at the resume point. On
-    InvertedDoublePendulum both runs trained on this way fell from 0.4-0.8 to 0.01 within 20
+    InvertedDoublePendulum both runs trained on this way fell from 0.4-0.8 to 0.01 within 25
     iterations of the jump (docs/results/inverted_double_pendulum/notes.md)."""
     from .ppo import annealed_learning_rate
 

@@ -58,9 +58,10 @@ class ActorCritic(nn.Module):
 def numpy_to_tensor(array: np.ndarray, device: torch.device | None = None, dtype: torch.dtype | None = None) -> torch.Tensor:
     """`torch.as_tensor` that never aliases read-only memory. Ray hands arrays over read-only, straight from
     its object store; a tensor sharing them could be written in place, which torch warns is undefined.
-    Those arrays are copied once (a batch is small next to the network's work); writable ones are shared."""
+    Those arrays are copied once, converted on the way (a batch is small next to the network's work);
+    writable ones are shared."""
     if not array.flags.writeable:
-        array = np.array(array)
+        return torch.tensor(array, dtype=dtype, device=device)
     return torch.as_tensor(array, dtype=dtype, device=device)
 
 
