@@ -16,8 +16,8 @@ from conftest import tiny_config
 from vgaifoso_core.cli import main as core_main
 from vgaifoso_core.demos import StatesPurpose, load_demo_video, load_expert_states
 from vgaifoso_core.paper_numbers import env_family, paper_number
-from vgaifoso_core.report import (CURVES_FILE, DEMO_COUNT_FILE, OBSERVER_FILE, RESULTS_FILE, RunRecord, Series, find_runs,
-                                  group_runs, make_report, results_markdown, table_row)
+from vgaifoso_core.report import (CURVES_FILE, DEMO_COUNT_FILE, OBSERVER_FILE, RESULTS_FILE, VARIANT_CURVES_FILE, RunRecord,
+                                  Series, find_runs, group_runs, make_report, results_markdown, table_row)
 from vgaifoso_core.trainer import ImitationTrainer
 
 T975 = {1: 12.7062047, 2: 4.3026527, 3: 3.1824463}  # Student t, two-sided 95%, by degrees of freedom
@@ -103,7 +103,7 @@ def test_table_numbers_come_from_the_metrics_files(runs, tmp_path):
     assert rows["gaifo/3"].incomplete == 1 and "(1 not finished)" in text
     assert "3 (seeds 3, 4, 6)" in text
     assert "steps to" in text and "## InvertedPendulum-v5" in text
-    for name in (CURVES_FILE, DEMO_COUNT_FILE, OBSERVER_FILE):
+    for name in (CURVES_FILE, VARIANT_CURVES_FILE, DEMO_COUNT_FILE, OBSERVER_FILE):
         assert report.figures[name] is None and f"]({name})" in text
         assert_nontrivial_png(tmp_path / name)
 
@@ -144,6 +144,8 @@ def test_missing_pieces_are_skipped_with_a_note(runs, tmp_path):
     text = (out / RESULTS_FILE).read_text()
     assert not (out / OBSERVER_FILE).exists()  # no observer runs here: no figure, and no stale one either
     assert "Observer L2 error on the expert's states (Fig. 5): not drawn: no run logged observer_l2_error_expert" in text
+    assert "each beside its default: not drawn: no config variants among these runs" in text
+    assert not (out / VARIANT_CURVES_FILE).exists()
     assert "(n=1, no interval)" in text and "1 (seed 3)" in text
     assert "No control runs on this env" in text
     assert f"{broken}: left out: its config.toml does not load" in text
@@ -204,8 +206,35 @@ def test_runs_that_differ_only_in_their_step_budget_share_a_row_unless_a_seed_re
     apart = group_runs([run("a", 0, 300_000), run("a-1M", 0, 1_000_000), run("b", 1, 300_000)])
     assert sorted((s.label, [r.seed for r in s.runs]) for s in apart) == [
         ("gaifo [total_steps=1000000]", [0]), ("gaifo [total_steps=300000]", [0, 1])]
+    assert all(s.default_config for s in apart)  # a budget is no config variant: both stay in Fig. 4
     gp = replace(base.discriminator, gradient_penalty=10.0)  # another variant still gets its own row
     mixed = group_runs([run("a", 0, 300_000), run("gp", 1, 1_000_000, discriminator=gp)])
     assert sorted(s.label for s in mixed) == ["gaifo", "gaifo [discriminator.gradient_penalty=10.0]"]
     text = results_markdown([table_row(s, 0.95) for s in shared], [], {}, 0.95, ["runs"])
     assert "gaifo on InvertedPendulum-v5: its runs had step budgets of 300,000 and 1,000,000 env steps" in text
+
+
+def test_curve_panels_keep_the_papers_figure_to_defaults_and_put_each_algos_variants_beside_its_default():
+    """Sixteen series in one panel hide the comparison (the IDP report had them): Fig. 4 draws the
+    defaults, and each algorithm with variants gets a panel of its own, with the controls to compare."""
+    from vgaifoso_core.report import curve_panels
+
+    def s(algo, variant="", env="E", k=10):
+        return Series(env, algo, k, variant, ())
+
+    gaifo, gp, absorbing = s("gaifo"), s("gaifo", "gradient_penalty=10"), s("gaifo", "absorbing_state=True")
+    short = Series("E", "vgaifo-so", 10, "total_steps=300000", (), config_variant="")  # seed 0 under two budgets
+    long = Series("E", "vgaifo-so", 10, "total_steps=1000000", (), config_variant="")
+    long_gp = Series("E", "vgaifo-so", 10, "gradient_penalty=10, total_steps=1000000", (), config_variant="gradient_penalty=10")
+    constant, horizon = s("control-constant"), s("control-constant", "fixed_horizon=True")
+    untrained, five = s("control-untrained-d"), s("gaifo", k=5)  # another demo count: not in the curves
+    other_env = s("tcn", env="F")
+    main, variants = curve_panels([gaifo, gp, absorbing, short, long, long_gp, constant, horizon, untrained, five, other_env])
+    assert [(p.title, p.series) for p in main] == [
+        ("E (10 demos)", (gaifo, short, long, constant, untrained)), ("F (10 demos)", (other_env,))]
+    assert [(p.title, p.series) for p in variants] == [
+        ("E: gaifo (10 demos)", (gaifo, gp, absorbing, constant, untrained)),
+        ("E: vgaifo-so (10 demos)", (short, long, long_gp, constant, untrained)),
+        ("E: control-constant (10 demos)", (constant, horizon, untrained))]
+    assert curve_panels([gaifo, constant])[1] == []
+    assert [p.series for p in curve_panels([gp, absorbing])[0]] == [(gp, absorbing)]  # no defaults: all of them

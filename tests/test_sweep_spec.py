@@ -214,6 +214,8 @@ def test_the_shipped_specs_load_and_plan():
     ("idp_gaifo_gradient_penalty", lambda c: c.discriminator.gradient_penalty == 10.0 and c.algo == "gaifo"),
     ("swimmer_vgaifo_gradient_penalty", lambda c: c.discriminator.gradient_penalty == 10.0 and c.algo == "vgaifo"),
     ("idp_vgaifoso_gradient_penalty", lambda c: c.discriminator.gradient_penalty == 10.0 and c.algo == "vgaifo-so"),
+    ("swimmer_vgaifoso_gradient_penalty",
+     lambda c: c.discriminator.gradient_penalty == 10.0 and c.algo == "vgaifo-so" and c.env.id == "Swimmer-v5"),
     ("hopper_gaifo_gradient_penalty", lambda c: c.discriminator.gradient_penalty == 10.0 and c.algo == "gaifo"),
     ("idp_vgaifoso_gradient_penalty_1m", lambda c: c.discriminator.gradient_penalty == 10.0 and c.total_steps == 1_000_000),
 ])

@@ -37,6 +37,7 @@ CONTROLS = ("control-constant", "control-untrained-d")
 """The survival-bias controls (DESIGN.md section 4): they score by staying alive, not by imitating."""
 
 CURVES_FILE = "learning_curves.png"
+VARIANT_CURVES_FILE = "learning_curves_variants.png"
 DEMO_COUNT_FILE = "demo_count.png"
 OBSERVER_FILE = "observer_l2.png"
 RESULTS_FILE = "results.md"
@@ -195,10 +196,17 @@ class Series:
     num_demos: int
     variant: str
     runs: tuple[RunRecord, ...]
+    # The variant less its step budget, where one seed under two budgets split the runs (None: the variant).
+    config_variant: str | None = None
 
     @property
     def label(self) -> str:
         return f"{self.algo} [{self.variant}]" if self.variant else self.algo
+
+    @property
+    def default_config(self) -> bool:
+        """Whether these runs use the defaults, step budget aside."""
+        return not (self.variant if self.config_variant is None else self.config_variant)
 
     @property
     def is_control(self) -> bool:
@@ -234,8 +242,10 @@ def _variants(keyed: Sequence[Keyed], ignore: Sequence[str]) -> dict[str, list[K
     return variants
 
 
-def _series(env: str, algo: str, num_demos: int, variant: str, keyed: Sequence[Keyed]) -> Series:
-    return Series(env, algo, num_demos, variant, tuple(sorted((r for _, r in keyed), key=lambda r: (r.seed, str(r.path)))))
+def _series(env: str, algo: str, num_demos: int, variant: str, keyed: Sequence[Keyed],
+            config_variant: str | None = None) -> Series:
+    return Series(env, algo, num_demos, variant, tuple(sorted((r for _, r in keyed), key=lambda r: (r.seed, str(r.path)))),
+                  config_variant)
 
 
 def group_runs(records: Sequence[RunRecord]) -> list[Series]:
@@ -253,7 +263,7 @@ def group_runs(records: Sequence[RunRecord]) -> list[Series]:
                 split = _variants(members, ignore=())
                 if len(split) > 1:
                     for budget, same in split.items():
-                        out.append(_series(env, algo, k, ", ".join(filter(None, (label, budget))), same))
+                        out.append(_series(env, algo, k, ", ".join(filter(None, (label, budget))), same, label))
                     continue
             out.append(_series(env, algo, k, label, members))
     algo_rank = {a: i for i, a in enumerate(ALGORITHMS)}
@@ -402,7 +412,9 @@ def results_markdown(rows: Sequence[TableRow], notes: Sequence[str], figures: di
         f"or above {target:g}, over the runs that reached it (reached/runs).",
         "",
     ]
-    for name, title in ((CURVES_FILE, "Learning curves (Fig. 4)"), (DEMO_COUNT_FILE, "Normalized return vs demonstrations (Fig. 3)"),
+    for name, title in ((CURVES_FILE, "Learning curves (Fig. 4), default configs"),
+                        (VARIANT_CURVES_FILE, "Learning curves of the config variants, each beside its default"),
+                        (DEMO_COUNT_FILE, "Normalized return vs demonstrations (Fig. 3)"),
                         (OBSERVER_FILE, "Observer L2 error on the expert's states (Fig. 5)")):
         why_not = figures.get(name)
         lines.append(f"![{title}]({name})" if why_not is None else f"*{title}: not drawn: {why_not}.*")
@@ -496,43 +508,97 @@ def _label_n(s: Series, n_max: int) -> str:
     return f"{s.label} (n={n_max})"
 
 
-def plot_learning_curves(series: Sequence[Series], out: Path, colors: dict[str, str]) -> str | None:
-    """Average true return vs env steps, per env; returns why it was not drawn, or None."""
-    envs = list(dict.fromkeys(s.env for s in series))
-    if not envs:
-        return "no runs"
-    plt = _pyplot()
-    fig, axes = _panels(plt, len(envs))
-    for ax, env in zip(axes, envs):
+@dataclass(frozen=True)
+class CurvePanel:
+    """One panel of learning curves: its title and the series it draws."""
+
+    title: str
+    series: tuple[Series, ...]
+
+
+def curve_panels(series: Sequence[Series]) -> tuple[list[CurvePanel], list[CurvePanel]]:
+    """The panels of the two learning-curve figures, at each env's curve demo count.
+
+    Fig. 4 gets one panel per env with the default-config series (a series per budget where one seed ran
+    under two; every series where an env has no default one), so that a report of many variants still
+    shows the paper's comparison. The variants figure gets one panel per (env, algo) with config
+    variants: the algo's default, its variants, and the env's default controls as the survival
+    reference."""
+    main, variants = [], []
+    for env in dict.fromkeys(s.env for s in series):
         k = curve_demos(series, env)
-        shown = [s for s in series if s.env == env and s.num_demos == k]
-        ranges = []
-        for s in shown:
-            curves = [c for c in (r.return_curve() for r in s.runs) if c.x]
-            if curves:
-                ranges.append(_draw_band(ax, aggregate_curves(curves), _style(s, colors), _label_n(s, len(curves))))
-        drawn = len(ranges)
-        for key, style, label in (("demonstrator_return", dict(color="green", ls=":", lw=1.0), "demonstrations"),
-                                  ("random_return", dict(color="black", ls=":", lw=0.8), "random")):
-            values = [r.summary[key] for s in shown for r in s.runs if r.summary and key in r.summary]
-            if values:
-                ax.axhline(float(np.mean(values)), label=label, **style)
-                ranges.append((float(np.mean(values)),) * 2)
-        _set_ylim(ax, ranges)
-        if not drawn:
-            ax.text(0.5, 0.5, "no evaluations yet", ha="center", va="center", transform=ax.transAxes)
-        _dress(ax, f"{env} ({k} demos)", "env steps", "average return (true reward)")
-    _save(fig, out, "Learning curves: mean over seeds, band = 95% t-interval; controls dashed")
+        at_k = [s for s in series if s.env == env and s.num_demos == k]
+        plain = [s for s in at_k if s.default_config]
+        main.append(CurvePanel(f"{env} ({k} demos)", tuple(plain or at_k)))
+        controls = [s for s in plain if s.is_control]
+        for algo in dict.fromkeys(s.algo for s in at_k if not s.default_config):
+            mine = [s for s in at_k if s.algo == algo]
+            others = [c for c in controls if c.algo != algo]
+            variants.append(CurvePanel(f"{env}: {algo} ({k} demos)", tuple(mine + others)))
+    return main, variants
+
+
+def _draw_curve_panel(ax, panel: CurvePanel, colors: dict[str, str], legend_below: bool) -> None:
+    ranges = []
+    for s in panel.series:
+        curves = [c for c in (r.return_curve() for r in s.runs) if c.x]
+        if curves:
+            ranges.append(_draw_band(ax, aggregate_curves(curves), _style(s, colors), _label_n(s, len(curves))))
+    drawn = len(ranges)
+    for key, style, label in (("demonstrator_return", dict(color="green", ls=":", lw=1.0), "demonstrations"),
+                              ("random_return", dict(color="black", ls=":", lw=0.8), "random")):
+        values = [r.summary[key] for s in panel.series for r in s.runs if r.summary and key in r.summary]
+        if values:
+            ax.axhline(float(np.mean(values)), label=label, **style)
+            ranges.append((float(np.mean(values)),) * 2)
+    _set_ylim(ax, ranges)
+    if not drawn:
+        ax.text(0.5, 0.5, "no evaluations yet", ha="center", va="center", transform=ax.transAxes)
+    _dress(ax, panel.title, "env steps", "average return (true reward)", legend_below=legend_below)
+
+
+def _plot_curve_panels(panels: Sequence[CurvePanel], out: Path, colors: dict[str, str], title: str,
+                       legend_below: bool = False) -> None:
+    """legend_below: for panels of many long variant labels, which would cover the curves inside."""
+    plt = _pyplot()
+    fig, axes = _panels(plt, len(panels), height=6.0 if legend_below else 3.6)
+    for ax, panel in zip(axes, panels):
+        _draw_curve_panel(ax, panel, colors, legend_below)
+    _save(fig, out, title)
+
+
+_CURVES_TITLE = "mean over seeds, band = 95% t-interval; controls dashed"
+
+
+def plot_learning_curves(series: Sequence[Series], out: Path, colors: dict[str, str]) -> str | None:
+    """Average true return vs env steps, per env, default configs; returns why it was not drawn, or None."""
+    main, _ = curve_panels(series)
+    if not main:
+        return "no runs"
+    _plot_curve_panels(main, out, colors, f"Learning curves: {_CURVES_TITLE}")
     return None
 
 
-def _dress(ax, title: str, xlabel: str, ylabel: str, grid_axis: str = "both") -> None:
+def plot_variant_curves(series: Sequence[Series], out: Path, colors: dict[str, str]) -> str | None:
+    """Each algorithm's config variants against its default and the controls; returns why it was not
+    drawn, or None."""
+    _, variants = curve_panels(series)
+    if not variants:
+        return "no config variants among these runs"
+    _plot_curve_panels(variants, out, colors, f"Config variants against the default: {_CURVES_TITLE}", legend_below=True)
+    return None
+
+
+def _dress(ax, title: str, xlabel: str, ylabel: str, grid_axis: str = "both", legend_below: bool = False) -> None:
     """Title, axis labels, a light grid and a small legend: the same on every panel."""
-    ax.set_title(title)
+    ax.set_title(title, fontsize=10)
     ax.set_xlabel(xlabel)
     ax.set_ylabel(ylabel)
     ax.grid(axis=grid_axis, alpha=0.3)
-    ax.legend(fontsize=7, loc="best")
+    if legend_below:
+        ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.16))
+    else:
+        ax.legend(fontsize=7, loc="best")
 
 
 def _save(fig, out: Path, title: str) -> None:
@@ -625,6 +691,7 @@ def make_report(paths: Sequence[str | Path], out_dir: Path, target: float = 0.95
     rows = tuple(table_row(s, target) for s in series)
     colors = palette(series)  # one for all figures: a series has the same color in each
     figures = {CURVES_FILE: plot_learning_curves(series, out_dir / CURVES_FILE, colors),
+               VARIANT_CURVES_FILE: plot_variant_curves(series, out_dir / VARIANT_CURVES_FILE, colors),
                DEMO_COUNT_FILE: plot_demo_count(rows, out_dir / DEMO_COUNT_FILE, colors),
                OBSERVER_FILE: plot_observer(series, out_dir / OBSERVER_FILE, colors)}
     for name, why in figures.items():
