@@ -7,8 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from vgaifoso_core.stats import (Curve, aggregate_curves, first_reaching, iqm, regularized_beta, t_cdf, t_interval,
-                                 t_quantile)
+from vgaifoso_core.stats import (Curve, aggregate_curves, first_reaching, iqm, ranks, regularized_beta, spearman, t_cdf,
+                                 t_interval, t_quantile)
 
 
 @pytest.mark.parametrize("x,a,b,expected", [
@@ -82,3 +82,20 @@ def test_first_reaching():
     assert first_reaching([10, 20, 30], [0.5, 0.96, 0.9], 0.95) == 20
     assert first_reaching([10, 20], [0.5, 0.6], 0.95) is None
     assert first_reaching(np.array([5.0]), np.array([1.0]), 1.0) == 5.0
+
+
+def test_ranks_share_ties():
+    assert list(ranks([3.0, 1.0, 2.0, 1.0])) == [4.0, 1.5, 3.0, 1.5]
+    assert list(ranks([5.0, 5.0, 5.0])) == [2.0, 2.0, 2.0]
+
+
+def test_spearman_by_hand():
+    assert spearman([1, 2, 3, 4], [10, 20, 30, 1000]) == pytest.approx(1.0)  # monotone: 1 whatever the scale
+    assert spearman([1, 2, 3, 4], [4, 3, 2, 1]) == pytest.approx(-1.0)
+    # ranks x: 1 2 3 4 5, y: 2 1 4 3 5; d^2 sums to 4; 1 - 6*4 / (5 * 24) = 0.8
+    assert spearman([1, 2, 3, 4, 5], [2, 1, 4, 3, 5]) == pytest.approx(0.8)
+    # with ties, Pearson's on the mean ranks: x ranks 1.5 1.5 3 4, y ranks 1 2 3 4 -> 0.9486832980505138
+    assert spearman([1, 1, 2, 3], [1, 2, 3, 4]) == pytest.approx(3.0 / math.sqrt(10.0))
+    assert math.isnan(spearman([1, 1, 1], [1, 2, 3]))
+    with pytest.raises(ValueError):
+        spearman([1, 2], [1, 2, 3])
