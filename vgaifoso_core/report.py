@@ -205,7 +205,8 @@ class Series:
 
     @property
     def default_config(self) -> bool:
-        """Whether these runs use the defaults, step budget aside."""
+        """Whether these runs are their group's baseline: none of the config keys that differ within
+        the (env, algo, demo count) group is off its default, the step budget aside."""
         return not (self.variant if self.config_variant is None else self.config_variant)
 
     @property
