@@ -52,18 +52,26 @@ def test_workers_killed_mid_collection_three_times(ip_demos, tmp_path, local_ray
     steps = 256
     runtime = RuntimeOptions(workers=2, envs_per_worker=1, replay=server.url, run_id="killed-workers")
     t = trainer("vgaifo-so", ip_demos, tmp_path, runtime=runtime,
-                ppo=replace(tiny_config("vgaifo-so").ppo, rollout_steps=steps), total_steps=6 * 2 * steps)
+                ppo=replace(tiny_config("vgaifo-so").ppo, rollout_steps=steps), total_steps=10 * 2 * steps)
     t._iteration()  # warm: the workers' first collection is not timed
-    killed = []
-    for _ in range(3):
+    iterations, killed = 1, []
+    while len(killed) < 3 and iterations < 9:
         pid = t.engine.worker_pids[0]  # the process that collected last
+        if pid in killed:
+            # The kill landed after its collection (a fast machine): the coordinator sees it only in the
+            # next collection, and until then it still names the dead process.
+            t._iteration()
+            iterations += 1
+            continue
         kill = later(0.3, lambda pid=pid: (os.kill(pid, signal.SIGKILL), killed.append(pid)))
-        metrics = t._iteration()
+        t._iteration()
+        iterations += 1
         kill.join()
     assert len(set(killed)) == 3  # a new process each time
     metrics = t._iteration()  # a kill that landed after its collection shows in the next one
+    iterations += 1
     assert metrics["actor_restarts"] == 3
-    assert metrics["env_steps"] == 5 * 2 * steps  # every iteration still had its full batch
+    assert metrics["env_steps"] == iterations * 2 * steps  # every iteration still had its full batch
     # a kill mid-collection loses that share of the iteration (records reach the store at its end)
     lost = metrics["replay_records_lost"]
     assert lost % steps == 0 and steps <= lost <= 3 * steps
