@@ -21,12 +21,12 @@ from vgaifoso_core.stats import spearman
 def paired(run: RunRecord) -> list[tuple[int, float, float]]:
     """(env steps, observer L2 error on the expert, normalized return) per evaluation: the observer
     error logged at or before the evaluation's iteration (the observer that made its reward)."""
-    errors = [(r["iteration"], r["observer_l2_error_expert"]) for r in run.rows if "observer_l2_error_expert" in r]
+    errors = run.observer_curve()  # x: iteration
     out = []
     for ev in run.evals:
-        before = [e for it, e in errors if it <= ev["iteration"]]
-        if before:
-            out.append((int(ev["env_steps"]), float(before[-1]), float(ev["normalized_return"])))
+        i = int(np.searchsorted(errors.x, ev["iteration"], side="right")) - 1
+        if i >= 0:
+            out.append((int(ev["env_steps"]), errors.y[i], float(ev["normalized_return"])))
     return out
 
 

@@ -558,35 +558,21 @@ def _draw_curve_panel(ax, panel: CurvePanel, colors: dict[str, str], legend_belo
     _dress(ax, panel.title, "env steps", "average return (true reward)", legend_below=legend_below)
 
 
-def _plot_curve_panels(panels: Sequence[CurvePanel], out: Path, colors: dict[str, str], title: str,
-                       legend_below: bool = False) -> None:
-    """legend_below: for panels of many long variant labels, which would cover the curves inside."""
+_CURVES_TITLE = "mean over seeds, band = 95% t-interval; controls dashed"
+
+
+def plot_curves(panels: Sequence[CurvePanel], out: Path, colors: dict[str, str], title: str, empty: str,
+                legend_below: bool = False) -> str | None:
+    """One learning-curve figure (average true return vs env steps), a panel each; returns why it was not
+    drawn (`empty`, where there are no panels), or None. legend_below: for panels of many long variant
+    labels, which would cover the curves inside."""
+    if not panels:
+        return empty
     plt = _pyplot()
     fig, axes = _panels(plt, len(panels), height=6.0 if legend_below else 3.6)
     for ax, panel in zip(axes, panels):
         _draw_curve_panel(ax, panel, colors, legend_below)
     _save(fig, out, title)
-
-
-_CURVES_TITLE = "mean over seeds, band = 95% t-interval; controls dashed"
-
-
-def plot_learning_curves(series: Sequence[Series], out: Path, colors: dict[str, str]) -> str | None:
-    """Average true return vs env steps, per env, default configs; returns why it was not drawn, or None."""
-    main, _ = curve_panels(series)
-    if not main:
-        return "no runs"
-    _plot_curve_panels(main, out, colors, f"Learning curves: {_CURVES_TITLE}")
-    return None
-
-
-def plot_variant_curves(series: Sequence[Series], out: Path, colors: dict[str, str]) -> str | None:
-    """Each algorithm's config variants against its default and the controls; returns why it was not
-    drawn, or None."""
-    _, variants = curve_panels(series)
-    if not variants:
-        return "no config variants among these runs"
-    _plot_curve_panels(variants, out, colors, f"Config variants against the default: {_CURVES_TITLE}", legend_below=True)
     return None
 
 
@@ -691,8 +677,11 @@ def make_report(paths: Sequence[str | Path], out_dir: Path, target: float = 0.95
     series = group_runs(records)
     rows = tuple(table_row(s, target) for s in series)
     colors = palette(series)  # one for all figures: a series has the same color in each
-    figures = {CURVES_FILE: plot_learning_curves(series, out_dir / CURVES_FILE, colors),
-               VARIANT_CURVES_FILE: plot_variant_curves(series, out_dir / VARIANT_CURVES_FILE, colors),
+    main, variants = curve_panels(series)
+    figures = {CURVES_FILE: plot_curves(main, out_dir / CURVES_FILE, colors, f"Learning curves: {_CURVES_TITLE}", "no runs"),
+               VARIANT_CURVES_FILE: plot_curves(variants, out_dir / VARIANT_CURVES_FILE, colors,
+                                                f"Config variants against the default: {_CURVES_TITLE}",
+                                                "no config variants among these runs", legend_below=True),
                DEMO_COUNT_FILE: plot_demo_count(rows, out_dir / DEMO_COUNT_FILE, colors),
                OBSERVER_FILE: plot_observer(series, out_dir / OBSERVER_FILE, colors)}
     for name, why in figures.items():

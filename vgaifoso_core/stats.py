@@ -119,17 +119,9 @@ def iqm(values: Sequence[float]) -> float:
 
 def ranks(values: Sequence[float]) -> np.ndarray:
     """1-based ranks, ties sharing the mean of the ranks they span."""
-    x = np.asarray(values, dtype=np.float64)
-    order = np.argsort(x, kind="stable")
-    out = np.empty(x.size, dtype=np.float64)
-    i = 0
-    while i < x.size:
-        j = i
-        while j + 1 < x.size and x[order[j + 1]] == x[order[i]]:
-            j += 1
-        out[order[i:j + 1]] = (i + j) / 2.0 + 1.0
-        i = j + 1
-    return out
+    _, inverse, counts = np.unique(np.asarray(values, dtype=np.float64), return_inverse=True, return_counts=True)
+    last = np.cumsum(counts)  # each distinct value spans ranks last - count + 1 .. last
+    return (last - (counts - 1) / 2.0)[inverse]
 
 
 def spearman(x: Sequence[float], y: Sequence[float]) -> float:
