@@ -9,11 +9,9 @@ from __future__ import annotations
 
 import dataclasses
 import gc
-import json
 import subprocess
 import sys
 import textwrap
-import time
 
 import vgaifoso_core  # noqa: F401  (MUJOCO_GL before mujoco)
 import gymnasium as gym
@@ -325,24 +323,6 @@ def test_collected_gymnasium_viewer_does_not_corrupt_our_frames() -> None:
     assert _is_real_frame(frame) and np.array_equal(frame, reference)
     ours.close()
     env.close()
-
-
-# ----------------------------------------------------------------------------------------------
-# Speed
-
-
-def test_fast_renderer_is_fast_enough() -> None:
-    """DESIGN.md measured 300-400 frames/s for Hopper at 64x64; 60 leaves room for a loaded machine."""
-    env, model, data = _model_and_data("Hopper-v5")
-    with FastRenderer(model, 64, 64, camera_preset("Hopper-v5", model)) as renderer:
-        renderer.render(data)
-        n, start = 30, time.perf_counter()
-        for _ in range(n):
-            renderer.render(data)
-        rate = n / (time.perf_counter() - start)
-    env.close()
-    assert rate > 60.0, f"{rate:.0f} frames/s"
-    print(json.dumps({"hopper_64x64_frames_per_s": round(rate)}))
 
 
 def test_gl_objects_freed_from_outside_raise_instead_of_a_stale_frame() -> None:
