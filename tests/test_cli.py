@@ -68,6 +68,12 @@ def test_eval_run_dir_json(small_run):
                for seed in ("5", "5", "6")]
     assert all(s["actions"] == "sampled" and s["mean_return"] > 0 for s in sampled)
     assert sampled[0]["mean_return"] == sampled[1]["mean_return"]  # the seed fixes the noise too
+    scaled = json.loads(vgaifoso("eval", str(run), "--episodes", "2", "--noise-scale", "1", "--json", "--seed", "5").stdout)
+    assert scaled["mean_return"] == sampled[0]["mean_return"] and scaled["noise_scale"] == 1.0
+    assert out["noise_scale"] == 0.0 and 0 < out["mean_length"] <= 1000
+    for bad in (["--noise-scale", "-1"], ["--sampled", "--noise-scale", "0.5"]):
+        proc = vgaifoso("eval", str(run), *bad, check=False)
+        assert proc.returncode == 2 and "--noise-scale" in proc.stderr
 
 
 def test_train_refuses_to_overwrite_a_run(small_run, ip_demos):

@@ -217,18 +217,22 @@ def cmd_eval(args: argparse.Namespace) -> int:
     from .returns import normalized_return
     from .trainer import load_run_policy
 
+    if args.noise_scale < 0 or (args.sampled and args.noise_scale not in (0.0, 1.0)):
+        raise ValueError(f"--noise-scale {args.noise_scale}: give a scale of 0 or more, or --sampled (scale 1), not both")
+    noise_scale = 1.0 if args.sampled else args.noise_scale
     policy, cfg, tree = load_run_policy(Path(args.run_dir))
     act = policy.deterministic_action
-    if args.sampled:  # the policy as it acts in training: its mean plus its own Gaussian noise
+    if noise_scale > 0:
         import torch
 
         generator = torch.Generator().manual_seed(args.seed)
-        act = lambda state: policy.act(state[None], generator)[0][0]  # noqa: E731
+        act = lambda state: policy.noisy_action(state, noise_scale, generator)  # noqa: E731
     result = run_episodes(act, cfg.env, args.episodes, seed=args.seed)
     out = {"normalized_return": normalized_return(result.mean_return, tree["random_return"], tree["demonstrator_return"]),
-           "mean_return": result.mean_return, "std_return": result.std_return, "env_steps": int(tree["env_steps"]),
+           "mean_return": result.mean_return, "std_return": result.std_return,
+           "mean_length": result.mean_length, "env_steps": int(tree["env_steps"]),
            "algo": cfg.algo, "env": cfg.env.id, "episodes": args.episodes,
-           "actions": "sampled" if args.sampled else "deterministic"}
+           "actions": "deterministic" if noise_scale == 0 else "sampled", "noise_scale": noise_scale}
     print(json.dumps(out) if args.json else " ".join(f"{k}={v}" for k, v in out.items()))
     return 0
 
@@ -303,6 +307,8 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--json", action="store_true")
     ev.add_argument("--sampled", action="store_true",
                     help="sample actions from the policy as in training (default: its mean action, as the trainer evaluates)")
+    ev.add_argument("--noise-scale", type=float, default=0.0, metavar="F",
+                    help="act with the mean plus F times the policy's own noise (0: the mean, 1: as --sampled)")
     ev.set_defaults(func=cmd_eval)
 
     rp = sub.add_parser("report", help="learning curves, demo-count bars, observer error and a results table from run folders")

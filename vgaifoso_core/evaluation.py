@@ -34,6 +34,10 @@ class EvalResult:
     def std_return(self) -> float:
         return float(np.std(self.returns))
 
+    @property
+    def mean_length(self) -> float:
+        return float(np.mean(self.lengths))
+
 
 def run_episodes(act: ActFn, env_cfg: EnvConfig, episodes: int, seed: int) -> EvalResult:
     """Episodes of the standard env (termination as the env defines it), seeds seed, seed+1, ..."""

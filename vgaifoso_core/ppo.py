@@ -62,6 +62,14 @@ class Policy:
     def deterministic_action(self, state: np.ndarray) -> np.ndarray:
         return self.act(np.asarray(state)[None], deterministic=True)[0][0]
 
+    @torch.no_grad()
+    def noisy_action(self, state: np.ndarray, noise_scale: float, generator: torch.Generator | None = None) -> np.ndarray:
+        """mean + noise_scale * std * N(0, 1) for one state: 0 is the mean action, 1 the policy as it acts
+        in training. In between says how much of a learned behaviour rests on its exploration noise."""
+        dist = self.net.distribution(self.normalize(np.asarray(state)[None]))
+        noise = torch.randn(dist.mean.shape, generator=generator, device=self.device)
+        return (dist.mean + noise_scale * dist.stddev * noise)[0].cpu().numpy().astype(np.float64)
+
     def weights(self) -> PolicyWeights:
         return PolicyWeights(
             version=self.version,
