@@ -196,9 +196,10 @@ def test_the_shipped_specs_load_and_plan():
     results = plan_runs(load_spec(REPO_ROOT / "configs" / "sweeps" / "cpu_swimmer_hopper.toml", cwd=REPO_ROOT))
     by_env = {env: sorted((p.algo, p.num_demos, p.seed) for p in results if p.env == env)
               for env in ("Swimmer-v5", "Hopper-v5")}
-    assert by_env["Swimmer-v5"] == sorted([(a, 10, s) for a in ("gaifo", "control-constant") for s in (0, 1, 2)]
-                                          + [("vgaifo-so", 10, 0)] + [("gaifo", k, 0) for k in (1, 5, 20)])
-    assert by_env["Hopper-v5"] == [("control-constant", 10, 0), ("gaifo", 10, 0), ("vgaifo-so", 10, 0)]
+    assert by_env["Swimmer-v5"] == sorted([(a, 10, s) for a in config_mod.ALGORITHMS for s in (0, 1, 2)]
+                                          + [(a, k, 0) for a in ("vgaifo-so", "gaifo") for k in (1, 5, 20)])
+    assert by_env["Hopper-v5"] == sorted((a, 10, s) for a in ("gaifo", "vgaifo-so", "control-constant", "control-untrained-d")
+                                         for s in (0, 1, 2))
     assert all(p.config.total_steps == (1_000_000 if p.env == "Swimmer-v5" else 300_000) for p in results)
     assert all(p.config.ppo.gamma == 0.9999 for p in results if p.env == "Swimmer-v5")
 
