@@ -1,7 +1,7 @@
 """What a TCN run's reward can tell apart: the expert's video against the same video reversed, shifted,
 mirrored or frozen, and the run's own policy.
 
-    python scripts/tcn_direction.py RUN_DIR [--episodes 2] [--demos DEMOS.npz]
+    python scripts/tcn_reward_variants.py RUN_DIR [--episodes 2] [--demos DEMOS.npz]
 
 The TCN reward is -|e(frame_t) - target_t|^2, with target_t the expert's mean embedding at time index
 t over the demos. It embeds single frames, so the order of the frames, and with it the direction of a
