@@ -7,8 +7,9 @@ The TCN reward is -|e(frame_t) - target_t|^2, with target_t the expert's mean em
 t over the demos. It embeds single frames, so the order of the frames, and with it the direction of a
 motion, reaches it only through which pose is shown at which t. Each variant of the expert's video is
 scored against the same targets: a reversed video scoring as well as the forward one means the reward
-cannot tell swimming forward from swimming back. The policy's episodes (mean action, the standard env)
-are printed with their true return beside their reward.
+cannot tell swimming forward from swimming back, and the frozen one is what holding still earns. The
+policy's episodes (mean action, the standard env) are printed with their true return beside their
+reward: a policy scoring near the frozen video is paid nothing for what it does.
 """
 
 from __future__ import annotations

@@ -217,8 +217,10 @@ def cmd_eval(args: argparse.Namespace) -> int:
     from .returns import normalized_return
     from .trainer import load_run_policy
 
-    if args.noise_scale < 0 or (args.sampled and args.noise_scale not in (0.0, 1.0)):
-        raise ValueError(f"--noise-scale {args.noise_scale}: give a scale of 0 or more, or --sampled (scale 1), not both")
+    if args.noise_scale < 0:
+        raise ValueError(f"--noise-scale {args.noise_scale}: the scale is 0 or more (0: the mean action)")
+    if args.sampled and args.noise_scale not in (0.0, 1.0):
+        raise ValueError(f"--noise-scale {args.noise_scale} with --sampled (scale 1): give one of them")
     noise_scale = 1.0 if args.sampled else args.noise_scale
     policy, cfg, tree = load_run_policy(Path(args.run_dir))
     act = policy.deterministic_action
