@@ -27,6 +27,9 @@ import pytest
 REPO = Path(__file__).resolve().parents[2]
 SOAK_SECONDS = float(os.environ.get("VGAIFOSO_SOAK_SECONDS", "60"))
 SETTLE_SECONDS = 10.0
+# Iterations done before memory is compared: a learner's first updates grow torch's allocator, and on a
+# loaded machine they can come after the store fills (seen: the observer learner +23% in a 60 s soak).
+WARM_ITERATIONS = 2
 FILL_TIMEOUT_SECONDS = 900.0
 CAPACITY = 4096
 
@@ -124,7 +127,7 @@ def test_long_run_keeps_memory_flat_and_the_store_bounded(tmp_path):
         shared: dict[int, int] = {}  # the latest shared (object store) resident bytes
         names: dict[int, str] = {}  # the latest title: an actor renames its process once it is created
         replay_max = 0.0
-        full_at = None  # when the store first held its capacity: memory is compared from then on
+        full_at = None  # when the store first held its capacity after WARM_ITERATIONS: compared from then on
         while full_at is None or (elapsed - full_at) < SETTLE_SECONDS + SOAK_SECONDS:
             elapsed = time.monotonic() - started
             assert full_at is not None or elapsed < FILL_TIMEOUT_SECONDS, "the store never filled up"
@@ -136,7 +139,7 @@ def test_long_run_keeps_memory_flat_and_the_store_bounded(tmp_path):
                     names[pid] = command_name(pid)
             metrics = scrape(port)
             replay_max = max(replay_max, metrics.get("vgaifoso_replay_records", 0.0))
-            if full_at is None and replay_max >= CAPACITY:
+            if full_at is None and replay_max >= CAPACITY and metrics.get("vgaifoso_iterations_total", 0.0) >= WARM_ITERATIONS:
                 full_at = elapsed
             time.sleep(5)
         final = scrape(port)
