@@ -27,11 +27,6 @@ from vgaifoso_core.tcn import TCNEmbedder
 from vgaifoso_core.trainer import CHECKPOINT_FILE, load_run_policy
 
 
-def episode_slices(lengths: tuple[int, ...]) -> list[slice]:
-    starts = np.concatenate([[0], np.cumsum(lengths)[:-1]])
-    return [slice(int(s), int(s) + int(n)) for s, n in zip(starts, lengths)]
-
-
 def video_variants(frames: np.ndarray, shift: int) -> dict[str, np.ndarray]:
     """One episode's frames [T, H, W, 3] as the variants scored; each keeps T frames."""
     return {
@@ -77,8 +72,8 @@ def main() -> None:
     demo = load_demo_video(demos_path, expect=cfg.env).first(cfg.num_demos)
 
     scores: dict[str, list[float]] = {}
-    for sl in episode_slices(demo.episode_lengths):
-        for name, frames in video_variants(demo.frames[sl], args.shift).items():
+    for start, length in zip(demo.episode_starts, demo.episode_lengths):
+        for name, frames in video_variants(demo.frames[start:start + length], args.shift).items():
             r = embedder.rewards(frames[1:], np.arange(1, len(frames)))  # time index t for the frame after step t
             scores.setdefault(name, []).append(float(r.mean()))
     print(f"{args.run_dir}: TCN on {cfg.env.id}, policy after {saved['env_steps']} env steps")

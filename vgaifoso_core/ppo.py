@@ -50,11 +50,7 @@ class Policy:
         """(actions, log-probs, values) for a [B, state_dim] batch; deterministic uses the mean action."""
         obs = self.normalize(states)
         dist = self.net.distribution(obs)
-        if deterministic:
-            actions = dist.mean
-        else:
-            noise = torch.randn(dist.mean.shape, generator=generator, device=self.device)
-            actions = dist.mean + dist.stddev * noise
+        actions = dist.mean if deterministic else self._perturbed(dist, 1.0, generator)
         log_prob = dist.log_prob(actions).sum(-1)
         value = self.net.value(obs)
         return actions.cpu().numpy().astype(np.float64), log_prob.cpu().numpy(), value.cpu().numpy()
@@ -67,8 +63,13 @@ class Policy:
         """mean + noise_scale * std * N(0, 1) for one state: 0 is the mean action, 1 the policy as it acts
         in training. In between says how much of a learned behaviour rests on its exploration noise."""
         dist = self.net.distribution(self.normalize(np.asarray(state)[None]))
+        return self._perturbed(dist, noise_scale, generator)[0].cpu().numpy().astype(np.float64)
+
+    def _perturbed(self, dist: torch.distributions.Normal, noise_scale: float,
+                   generator: torch.Generator | None) -> torch.Tensor:
+        """mean + noise_scale * std * N(0, 1): scale 1 is a sample of the policy itself."""
         noise = torch.randn(dist.mean.shape, generator=generator, device=self.device)
-        return (dist.mean + noise_scale * dist.stddev * noise)[0].cpu().numpy().astype(np.float64)
+        return dist.mean + noise_scale * dist.stddev * noise
 
     def weights(self) -> PolicyWeights:
         return PolicyWeights(
