@@ -12,23 +12,16 @@ import argparse
 
 import numpy as np
 
-from vgaifoso_core.envs import PairedEnv
+from vgaifoso_core.envs import PairedEnv, play_episode
 from vgaifoso_core.experts import load_expert
 from vgaifoso_core.trainer import load_run_policy
 
 
 def cart_positions(act, env_cfg, episodes: int, seed: int) -> np.ndarray:
-    xs = []
+    """The cart's x after each step, over `episodes` deterministic episodes."""
     with PairedEnv(env_cfg, seed=seed, render=False, for_evaluation=True) as env:
-        for ep in range(episodes):
-            state, _ = env.reset(seed=seed + ep)
-            done = False
-            while not done:
-                step = env.step(act(state))
-                state = step.state
-                xs.append(state[0])
-                done = step.done
-    return np.asarray(xs)
+        played = [play_episode(env, act, seed + ep) for ep in range(episodes)]
+    return np.concatenate([e.states[1:, 0] for e in played])
 
 
 def main() -> None:

@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from vgaifoso_core.config import EnvConfig
-from vgaifoso_core.envs import PairedEnv
+from vgaifoso_core.envs import PairedEnv, play_episode
 from vgaifoso_core.experts import load_expert
 from vgaifoso_core.paths import experts_dir
 
@@ -21,18 +21,11 @@ from vgaifoso_core.paths import experts_dir
 def sheet(env_id: str, steps: int = 200, tiles: int = 8, scale: int = 2) -> tuple[np.ndarray, dict]:
     expert = load_expert(env_id)
     with PairedEnv(EnvConfig(id=env_id), seed=0, for_evaluation=True) as env:
-        state, frame = env.reset(seed=0)
-        frames = [frame]
-        for _ in range(steps):
-            step = env.step(expert.act(state))
-            frames.append(step.frame)
-            state = step.state
-            if step.done:
-                break
+        frames = play_episode(env, expert.act, seed=0, max_steps=steps).frames
     pick = np.linspace(0, len(frames) - 1, tiles).astype(int)
-    chosen = np.stack([frames[i] for i in pick])
+    chosen = frames[pick]
     row = np.concatenate(list(chosen), axis=1)
-    stats = {"frames": len(frames), "mean": float(chosen.mean()), "std_over_time": float(np.stack(frames).std(0).mean())}
+    stats = {"frames": len(frames), "mean": float(chosen.mean()), "std_over_time": float(frames.std(0).mean())}
     return row.repeat(scale, 0).repeat(scale, 1), stats
 
 

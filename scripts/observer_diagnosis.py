@@ -25,7 +25,7 @@ import torch
 from vgaifoso_core.checkpoint import load_checkpoint
 from vgaifoso_core.demos import StatesPurpose, load_demo_video, load_expert_states
 from vgaifoso_core.discriminator import Discriminator
-from vgaifoso_core.envs import PairedEnv
+from vgaifoso_core.envs import PairedEnv, play_episode
 from vgaifoso_core.frames import stacks_to_channels
 from vgaifoso_core.observer import StateObserver
 from vgaifoso_core.trainer import CHECKPOINT_FILE, load_run_policy
@@ -33,20 +33,9 @@ from vgaifoso_core.trainer import CHECKPOINT_FILE, load_run_policy
 
 def rollout(act, env_cfg, episodes: int, seed: int) -> list[tuple[np.ndarray, np.ndarray]]:
     """[(states [T+1, d], frame stacks [T+1, k, H, W, 3])] per episode, with sampled actions."""
-    out = []
     with PairedEnv(env_cfg, seed=seed, render=True) as env:
-        for ep in range(episodes):
-            state, _ = env.reset(seed=seed + ep)
-            states, stacks = [state], [env.stack()]
-            done = False
-            while not done:
-                step = env.step(act(state))
-                state = step.state
-                states.append(state)
-                stacks.append(env.stack())
-                done = step.done
-            out.append((np.asarray(states), np.asarray(stacks)))
-    return out
+        played = [play_episode(env, act, seed + ep) for ep in range(episodes)]
+    return [(e.states, e.stacks(env_cfg.frame_stack)) for e in played]
 
 
 def dimension_table(pred: np.ndarray, true: np.ndarray) -> list[tuple[float, float]]:

@@ -22,7 +22,7 @@ import numpy as np
 
 from vgaifoso_core.checkpoint import load_checkpoint
 from vgaifoso_core.demos import load_demo_video
-from vgaifoso_core.envs import PairedEnv
+from vgaifoso_core.envs import PairedEnv, play_episode
 from vgaifoso_core.tcn import TCNEmbedder
 from vgaifoso_core.trainer import CHECKPOINT_FILE, load_run_policy
 
@@ -40,17 +40,9 @@ def video_variants(frames: np.ndarray, shift: int) -> dict[str, np.ndarray]:
 
 def policy_episodes(act, env_cfg, episodes: int, seed: int) -> list[tuple[np.ndarray, float]]:
     """(frames [T+1, H, W, 3], true return) per episode of the standard env."""
-    out = []
     with PairedEnv(env_cfg, seed=seed, render=True, for_evaluation=True) as env:
-        for ep in range(episodes):
-            state, frame = env.reset(seed=seed + ep)
-            frames, total, done = [frame], 0.0, False
-            while not done:
-                step = env.step(act(state))
-                state, total, done = step.state, total + step.reward, step.done
-                frames.append(step.frame)
-            out.append((np.asarray(frames), total))
-    return out
+        played = [play_episode(env, act, seed + ep) for ep in range(episodes)]
+    return [(e.frames, e.total_return) for e in played]
 
 
 def main() -> None:

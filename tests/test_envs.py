@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 
 from vgaifoso_core.config import EnvConfig
-from vgaifoso_core.envs import TERMINATION_IGNORED_KEY, IgnoreTermination, PairedEnv, Step, make_env, mujoco_env_ids
+from vgaifoso_core.envs import (TERMINATION_IGNORED_KEY, IgnoreTermination, PairedEnv, Step, make_env, mujoco_env_ids,
+                                play_episode)
 from vgaifoso_core.frames import stack_indices
 
 HOPPER = EnvConfig(id="Hopper-v5")
@@ -157,6 +158,58 @@ def test_stack_without_a_renderer_is_refused() -> None:
         env.reset()
         with pytest.raises(RuntimeError, match="renderer"):
             env.stack()
+
+
+def _replayed_policy(actions: np.ndarray):
+    """act(state) giving the next of `actions` in turn: the same actions for a hand loop and play_episode."""
+    it = iter(actions)
+    return lambda _state: next(it)
+
+
+def test_play_episode_is_the_hand_loop_step_for_step() -> None:
+    actions = _actions(2000, 3, seed=3)
+    with PairedEnv(HOPPER, seed=0) as env:
+        state, frame = env.reset(seed=11)
+        states, frames, rewards = [state], [frame], []
+        for action in actions:
+            step = env.step(action)
+            states.append(step.state)
+            frames.append(step.frame)
+            rewards.append(step.reward)
+            if step.done:
+                break
+        played = play_episode(env, _replayed_policy(actions), seed=11)
+    assert played.length == len(states) - 1 < 1000  # random actions make Hopper fall
+    assert played.terminated
+    assert np.array_equal(played.states, np.stack(states))
+    assert np.array_equal(played.frames, np.stack(frames))
+    total = 0.0
+    for r in rewards:  # summed in step order, as the evaluation always did
+        total += r
+    assert played.total_return == total
+
+
+def test_play_episode_stops_after_max_steps_and_without_frames_when_not_rendering() -> None:
+    with PairedEnv(HOPPER, seed=0, render=False) as env:
+        played = play_episode(env, lambda _s: np.zeros(3), seed=5, max_steps=7)
+        assert played.length == 7 and played.states.shape == (8, env.state_dim)
+        assert played.frames is None and not played.terminated
+        with pytest.raises(ValueError, match="without rendering"):
+            played.stacks(3)
+        assert play_episode(env, lambda _s: np.zeros(3), seed=5, max_steps=0).length == 0
+
+
+def test_episode_stacks_are_the_stacks_the_env_gave() -> None:
+    cfg = dataclasses.replace(HOPPER, frame_stack=4)
+    actions = _actions(6, 3, seed=1)
+    with PairedEnv(cfg, seed=0) as env:
+        env.reset(seed=2)
+        stacks = [env.stack()]
+        for action in actions:
+            env.step(action)
+            stacks.append(env.stack())
+        played = play_episode(env, _replayed_policy(actions), seed=2, max_steps=len(actions))
+    assert np.array_equal(played.stacks(4), np.stack(stacks))
 
 
 # ----------------------------------------------------------------------------------------------

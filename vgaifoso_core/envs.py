@@ -12,6 +12,7 @@ from __future__ import annotations
 import difflib
 import time
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, SupportsFloat
 
@@ -22,6 +23,7 @@ import mujoco
 import numpy as np
 
 from vgaifoso_core.config import EnvConfig
+from vgaifoso_core.frames import stack_indices
 from vgaifoso_core.rendering import FastRenderer, camera_preset, merge_camera
 
 TERMINATION_IGNORED_KEY = "termination_ignored"
@@ -247,3 +249,46 @@ class PairedEnv:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+@dataclass(frozen=True)
+class Episode:
+    """One played episode: the reset state (and frame), then one per step."""
+
+    # [T+1, state_dim] float64: the reset state, then the state after each action.
+    states: np.ndarray
+    # [T+1, H, W, 3] uint8 frames of those states; None when the env does not render.
+    frames: np.ndarray | None
+    # The env's own rewards, summed in step order: for evaluation only, never for training an imitator.
+    total_return: float
+    # T, the number of actions taken.
+    length: int
+    # The episode ended by the task's rule (False when the time limit or `max_steps` cut it).
+    terminated: bool
+
+    def stacks(self, stack: int) -> np.ndarray:
+        """[T+1, stack, H, W, 3]: the frame stack at each step, as `PairedEnv.stack` gave it then."""
+        if self.frames is None:
+            raise ValueError("this episode was played without rendering: it has no frames to stack")
+        t = np.arange(len(self.frames))
+        return self.frames[stack_indices(t, np.zeros_like(t), stack)]
+
+
+def play_episode(env: PairedEnv, act: Callable[[np.ndarray], np.ndarray], seed: int,
+                 max_steps: int | None = None) -> Episode:
+    """Reset `env` with `seed` and act until the episode ends, or after `max_steps` actions.
+
+    The one episode loop of evaluation, demo recording and the analysis scripts, so that they all
+    see the same episode for the same seed and policy.
+    """
+    state, frame = env.reset(seed=seed)
+    states, frames, total, terminated = [state], [frame], 0.0, False
+    while max_steps is None or len(states) <= max_steps:
+        step = env.step(act(state))
+        state, total, terminated = step.state, total + step.reward, step.terminated
+        states.append(state)
+        frames.append(step.frame)
+        if step.done:
+            break
+    return Episode(states=np.stack(states), frames=None if frame is None else np.stack(frames),
+                   total_return=total, length=len(states) - 1, terminated=terminated)

@@ -14,7 +14,7 @@ import gymnasium
 import numpy as np
 
 from .config import EnvConfig
-from .envs import PairedEnv
+from .envs import PairedEnv, play_episode
 from .paths import cache_dir
 from .returns import normalized_return
 
@@ -41,23 +41,9 @@ class EvalResult:
 
 def run_episodes(act: ActFn, env_cfg: EnvConfig, episodes: int, seed: int) -> EvalResult:
     """Episodes of the standard env (termination as the env defines it), seeds seed, seed+1, ..."""
-    env = PairedEnv(replace(env_cfg, fixed_horizon=False), seed=seed, render=False, for_evaluation=True)
-    returns, lengths = [], []
-    try:
-        for ep in range(episodes):
-            state, _ = env.reset(seed=seed + ep)
-            total, length, done = 0.0, 0, False
-            while not done:
-                step = env.step(act(state))
-                total += step.reward
-                length += 1
-                state = step.state
-                done = step.terminated or step.truncated
-            returns.append(total)
-            lengths.append(length)
-    finally:
-        env.close()
-    return EvalResult(tuple(returns), tuple(lengths))
+    with PairedEnv(replace(env_cfg, fixed_horizon=False), seed=seed, render=False, for_evaluation=True) as env:
+        played = [play_episode(env, act, seed + ep) for ep in range(episodes)]
+    return EvalResult(tuple(e.total_return for e in played), tuple(e.length for e in played))
 
 
 def random_return(env_cfg: EnvConfig, episodes: int = 50, seed: int = 12345) -> float:

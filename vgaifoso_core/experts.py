@@ -22,7 +22,7 @@ from . import config as config_mod
 from .checkpoint import load_checkpoint, save_checkpoint
 from .config import EnvConfig, TrainConfig
 from .demos import DemoVideo, ExpertStates, camera_to_dict
-from .envs import PairedEnv
+from .envs import PairedEnv, play_episode
 from .evaluation import EvalResult, random_return, run_episodes
 from .paths import experts_dir, safe_name
 from .ppo import Policy, PPOLearner
@@ -202,31 +202,18 @@ def _train_sac_expert(cfg: TrainConfig, out: Path, log: Callable[[str], None]) -
 def record_demos(act: Callable[[np.ndarray], np.ndarray], env_cfg: EnvConfig, episodes: int, seed: int,
                  log: Callable[[str], None] | None = None) -> tuple[DemoVideo, ExpertStates]:
     """Render `episodes` of a deterministic policy: the video (frames only) and, apart, its true states."""
-    env = PairedEnv(env_cfg, seed=seed, render=True, for_evaluation=True)
-    frames, states, lengths, returns, seeds = [], [], [], [], []
-    try:
+    with PairedEnv(env_cfg, seed=seed, render=True, for_evaluation=True) as env:
+        played = []
         for ep in range(episodes):
-            state, frame = env.reset(seed=seed + ep)
-            ep_frames, ep_states, total, done = [frame], [state], 0.0, False
-            while not done:
-                step = env.step(act(state))
-                total += step.reward
-                ep_frames.append(step.frame)
-                ep_states.append(step.state)
-                state = step.state
-                done = step.terminated or step.truncated
-            frames += ep_frames
-            states += ep_states
-            lengths.append(len(ep_frames))
-            returns.append(total)
-            seeds.append(seed + ep)
+            played.append(play_episode(env, act, seed + ep))
             if log:
-                log(f"demo {ep + 1}/{episodes}: return {total:.1f}, {len(ep_frames) - 1} steps")
+                log(f"demo {ep + 1}/{episodes}: return {played[-1].total_return:.1f}, {played[-1].length} steps")
         camera = camera_to_dict(env.renderer.camera)
-    finally:
-        env.close()
+    lengths = tuple(e.length + 1 for e in played)  # frames per episode: the reset frame and one per step
     video = DemoVideo(env_id=env_cfg.id, frame_height=env_cfg.frame_height, frame_width=env_cfg.frame_width,
-                      frame_stack=env_cfg.frame_stack, camera=camera, seeds=tuple(seeds), returns=tuple(returns),
-                      episode_lengths=tuple(lengths), frames=np.stack(frames))
-    expert_states = ExpertStates(env_id=env_cfg.id, episode_lengths=tuple(lengths), states=np.stack(states))
+                      frame_stack=env_cfg.frame_stack, camera=camera, seeds=tuple(range(seed, seed + episodes)),
+                      returns=tuple(e.total_return for e in played), episode_lengths=lengths,
+                      frames=np.concatenate([e.frames for e in played]))
+    expert_states = ExpertStates(env_id=env_cfg.id, episode_lengths=lengths,
+                                 states=np.concatenate([e.states for e in played]))
     return video, expert_states

@@ -10,7 +10,7 @@ import numpy as np
 
 from .config import EnvConfig
 from .demos import DemoVideo
-from .envs import PairedEnv
+from .envs import PairedEnv, play_episode
 
 CURVE_FILE = "learning_curve.png"
 VIDEO_FILE = "expert_vs_imitator.gif"
@@ -60,18 +60,8 @@ def side_by_side_video(run_dir: Path, demo: DemoVideo, act: Callable[[np.ndarray
     import imageio.v2 as imageio
 
     expert = demo.frames[: min(demo.episode_lengths[0], max_frames)]
-    env = PairedEnv(env_cfg, seed=seed, render=True, for_evaluation=True)
-    try:
-        state, frame = env.reset(seed=seed)
-        imitator = [frame]
-        while len(imitator) < max_frames:
-            step = env.step(act(state))
-            imitator.append(step.frame)
-            state = step.state
-            if step.terminated or step.truncated:
-                break
-    finally:
-        env.close()
+    with PairedEnv(env_cfg, seed=seed, render=True, for_evaluation=True) as env:
+        imitator = play_episode(env, act, seed, max_steps=max_frames - 1).frames
     n = max(len(expert), len(imitator))
     pad = lambda seq, i: seq[min(i, len(seq) - 1)]  # noqa: E731 - hold the last frame of the shorter one
     gap = np.full((expert.shape[1], 2, 3), 255, dtype=np.uint8)
