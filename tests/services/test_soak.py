@@ -5,8 +5,11 @@ The observer's FIFO is small (4096 records), so the store fills early and evicts
 Memory is measured for $VGAIFOSO_SOAK_SECONDS (60 s by default, so that the suite stays short; the
 issue's 30-minute soak is `VGAIFOSO_SOAK_SECONDS=1800 pytest tests/services/test_soak.py -s`) from
 SETTLE_SECONDS after the store first holds its capacity, however long filling it takes on a loaded
-machine: growth then is a leak, not the store filling up. Memory is a process's private resident
-memory (see `resident_bytes`): the shared pages of Ray's object store that a process touches grow
+machine: growth then is a leak, not the store filling up. Growth is that of each process's typical level
+(see `typical_growth`), not of single samples: a sample can land in a transient peak (the observer
+learner's predictions on an iteration's frames: +100-200 MiB for a second or two, freed right after; one
+such last sample failed CI at +35%). Memory is a process's private resident memory (see
+`resident_bytes`): the shared pages of Ray's object store that a process touches grow
 for a long time in every process that reads objects (seen here: 0 -> 120 MiB in 5 minutes while
 the private part stayed within 1%) and are the store's, bounded by its size.
 """
@@ -22,13 +25,15 @@ import time
 import urllib.request
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 REPO = Path(__file__).resolve().parents[2]
 SOAK_SECONDS = float(os.environ.get("VGAIFOSO_SOAK_SECONDS", "60"))
 SETTLE_SECONDS = 10.0
-# Iterations done before memory is compared: a learner's first updates grow torch's allocator, and on a
-# loaded machine they can come after the store fills (seen: the observer learner +23% in a 60 s soak).
+# Iterations done before memory is compared: a learner's first update grows torch's allocator, and on a
+# loaded machine it can come after the store fills (seen: the observer learner 360 -> 510 MiB over its
+# first iteration, then 510 -> 519 MiB over the next 60).
 WARM_ITERATIONS = 2
 FILL_TIMEOUT_SECONDS = 900.0
 CAPACITY = 4096
@@ -49,6 +54,34 @@ minibatches_per_epoch = 8
 expert_transitions_per_iteration = 256
 analysis_frames = 64
 """
+
+
+def typical_growth(series: list[int]) -> float:
+    """Relative rise of a memory series' typical level: the median of its last third against the median
+    of its first third. A leak raises the whole series (its memory is never given back); a transient
+    peak, or a dip while a process briefly holds less, moves a median by at most one sample, wherever
+    it falls. (Seen on the observer learner under load: peaks of +200 MiB in 1 sample of 6, dips of
+    -30 MiB, and a level that rose 1.7% over 60 iterations.)"""
+    third = len(series) // 3
+    if third < 2:
+        raise ValueError(f"{len(series)} samples: too few to compare the first and last thirds")
+    first, last = float(np.median(series[:third])), float(np.median(series[-third:]))
+    return (last - first) / first
+
+
+def test_typical_growth_sees_a_leak_through_peaks_and_dips_and_not_them_alone():
+    flat = [300] * 30
+    noisy = flat.copy()
+    noisy[1] = noisy[17] = noisy[-1] = 500  # +67% samples, the last one included
+    noisy[3] = noisy[-4] = 270  # dips, one in each compared third
+    assert typical_growth(flat) == 0.0
+    assert typical_growth(noisy) == 0.0
+    leak = [300 + 2 * i for i in range(30)]  # +20% over the window
+    leak[0] = leak[-1] = 500
+    # medians of 10: first third 302..318 and a peak -> (310 + 312) / 2; last third 340..354 and a peak -> (348 + 350) / 2
+    assert typical_growth(leak) == (349 - 311) / 311
+    with pytest.raises(ValueError, match="too few"):
+        typical_growth([300] * 5)
 
 
 def descendants(root: int) -> list[int]:
@@ -141,7 +174,7 @@ def test_long_run_keeps_memory_flat_and_the_store_bounded(tmp_path):
             replay_max = max(replay_max, metrics.get("vgaifoso_replay_records", 0.0))
             if full_at is None and replay_max >= CAPACITY and metrics.get("vgaifoso_iterations_total", 0.0) >= WARM_ITERATIONS:
                 full_at = elapsed
-            time.sleep(5)
+            time.sleep(2)
         final = scrape(port)
     finally:
         os.killpg(proc.pid, signal.SIGTERM)
@@ -154,14 +187,16 @@ def test_long_run_keeps_memory_flat_and_the_store_bounded(tmp_path):
     warm = full_at + SETTLE_SECONDS
     assert final["vgaifoso_iterations_total"] >= 3
     assert 0 < replay_max <= CAPACITY + 2 * 4  # the bound; a put may add one step's reset frames per env
-    growth = {}
+    growth, peak = {}, {}
     for pid, series in samples.items():
         after = [rss for t, rss in series if t >= warm]
-        if len(after) >= 3 and series[0][0] < warm and after[0] > 50 * 2**20:  # lived through; not a tiny helper
-            growth[pid] = (after[-1] - after[0]) / after[0]
+        if len(after) >= 6 and series[0][0] < warm and after[0] > 50 * 2**20:  # lived through; not a tiny helper
+            growth[pid], peak[pid] = typical_growth(after), max(after)
     assert len(growth) >= 4, "expected the driver, 2 rollout workers and the store/learner actors"
-    report = "\n".join(f"{g:+.1%} {samples[pid][-1][1] / 2**20:7.0f} MiB private {shared[pid] / 2**20:6.0f} MiB shared  "
-                       f"{names[pid]}" for pid, g in sorted(growth.items(), key=lambda kv: -kv[1]))
-    print(f"soak {SOAK_SECONDS:.0f} s, {final['vgaifoso_env_steps_total']:.0f} env steps, private resident memory "
-          "growth after warm-up (shared: Ray's object store pages the process has touched):\n" + report)
+    report = "\n".join(f"{g:+.1%} {samples[pid][-1][1] / 2**20:7.0f} MiB private (peak {peak[pid] / 2**20:5.0f}) "
+                       f"{shared[pid] / 2**20:6.0f} MiB shared  {names[pid]}"
+                       for pid, g in sorted(growth.items(), key=lambda kv: -kv[1]))
+    print(f"soak {SOAK_SECONDS:.0f} s, {final['vgaifoso_env_steps_total']:.0f} env steps, growth of each process's "
+          "typical private resident memory after warm-up (shared: Ray's object store pages the process has touched):\n"
+          + report)
     assert max(growth.values()) < 0.10, report
