@@ -18,6 +18,7 @@ from vgaifoso_core.demos import StatesPurpose, load_demo_video, load_expert_stat
 from vgaifoso_core.paper_numbers import env_family, paper_number
 from vgaifoso_core.report import (CURVES_FILE, DEMO_COUNT_FILE, OBSERVER_FILE, RESULTS_FILE, VARIANT_CURVES_FILE, RunRecord,
                                   Series, find_runs, group_runs, make_report, results_markdown, table_row)
+from vgaifoso_core.run_archive import ARCHIVE_DIR, ARCHIVED_KEYS, ArchiveError, compact_row, dedupe_runs
 from vgaifoso_core.trainer import ImitationTrainer
 
 T975 = {1: 12.7062047, 2: 4.3026527, 3: 3.1824463}  # Student t, two-sided 95%, by degrees of freedom
@@ -152,6 +153,99 @@ def test_missing_pieces_are_skipped_with_a_note(runs, tmp_path):
     assert_nontrivial_png(out / CURVES_FILE)
     assert core_main(["report", str(tmp_path / "nowhere"), "--out", str(out)]) == 2
     assert core_main(["report", str(broken), "--out", str(out)]) == 2  # nothing readable at all
+
+
+def table(report) -> dict[str, tuple]:
+    """A report's numbers by row: what a redrawn report must give again."""
+    return {f"{r.series.label}/{r.series.num_demos}": (r.final.n, r.final.mean, r.final.low, r.final.high, r.iqm,
+                                                        r.last_evals, r.final_return, r.env_steps, r.wall_time_s,
+                                                        tuple(r.steps_to_target), r.incomplete)
+            for r in report.rows}
+
+
+def assert_same_table(a: dict, b: dict) -> None:
+    assert a.keys() == b.keys()
+    for key in a:
+        for x, y in zip(a[key], b[key]):
+            if isinstance(x, tuple):
+                assert x == y, key
+            elif not (isinstance(x, float) and math.isnan(x) and math.isnan(y)):
+                assert y == pytest.approx(x, rel=1e-5, abs=1e-6), key  # the archive keeps 6 significant digits
+
+
+@pytest.mark.slow
+def test_a_report_redrawn_from_its_archive_alone_gives_the_same_numbers(runs, tmp_path):
+    first = make_report([runs], tmp_path / "first")
+    archive = tmp_path / "first" / ARCHIVE_DIR
+    assert first.archive == archive
+    copies = sorted(m.parent for m in archive.rglob("metrics.jsonl"))
+    assert len(copies) == len(list(runs.iterdir())) == 8
+    assert all(c.relative_to(archive).parts[0] == "InvertedPendulum-v5" for c in copies)
+    for copy in copies:
+        rows = metrics(copy)
+        assert rows and all(set(r) <= set(ARCHIVED_KEYS) for r in rows)
+    # the running run: its complete rows only, and no summary, as in its folder
+    running = [c for c in copies if c.name.startswith("gaifo-n3-s6-")]
+    assert len(running) == 1 and not (running[0] / "summary.json").exists()
+    assert len(metrics(running[0])) == len(metrics(runs / "gaifo-s6"))
+    assert "`runs/` beside this file" in (tmp_path / "first" / RESULTS_FILE).read_text()
+    moved = shutil.copytree(archive, tmp_path / "elsewhere" / ARCHIVE_DIR)  # the archive alone, away from the runs
+    redrawn = make_report([moved], tmp_path / "redrawn")
+    assert_same_table(table(first), table(redrawn))
+    for name in (CURVES_FILE, VARIANT_CURVES_FILE, DEMO_COUNT_FILE, OBSERVER_FILE):
+        assert redrawn.figures[name] is None
+        assert_nontrivial_png(tmp_path / "redrawn" / name)
+
+
+@pytest.mark.slow
+def test_a_run_read_twice_counts_once_and_a_new_run_joins_the_archive(runs, tmp_path, ip_demos):
+    out = tmp_path / "report"
+    first = make_report([runs], out)
+    extra = train(tmp_path / "new", "gaifo-s7", ip_demos, "gaifo", 7)
+    again = make_report([out / ARCHIVE_DIR, runs, extra], out)  # every earlier run twice, one new one
+    assert sum(r.final.n for r in again.rows) == sum(r.final.n for r in first.rows) + 1
+    assert table(again)["gaifo/3"][0] == table(first)["gaifo/3"][0] + 1
+    assert [n for n in again.notes if "read twice" in n][0].startswith("8 run(s) were read twice")
+    assert len(list((out / ARCHIVE_DIR).rglob("metrics.jsonl"))) == 9
+    # a run's copy and its folder: the one with more rows is kept, here the folder of the longer run
+    longer = tmp_path / "longer"
+    shutil.copytree(runs / "gaifo-s6", longer)
+    with open(longer / "metrics.jsonl", "a") as f:
+        f.write('\n{"iteration": 99, "env_steps": 99999, "wall_time_s": 1.0}\n')
+    records, notes = find_runs([out / ARCHIVE_DIR, longer])
+    kept, repeated = dedupe_runs(records)
+    assert len(kept) == 9 and len(repeated) == 1
+    assert [r.path for r in kept if r.seed == 6] == [longer]
+
+
+@pytest.mark.slow
+def test_redrawing_from_fewer_runs_refuses_to_drop_archived_ones_unless_told(runs, tmp_path):
+    out = tmp_path / "report"
+    make_report([runs], out)
+    before = sorted(p.relative_to(out) for p in (out / ARCHIVE_DIR).rglob("*"))
+    with pytest.raises(ArchiveError, match=r"holds 7 archived run\(s\) this report was not given.*--drop-archived"):
+        make_report([runs / "gaifo-s3"], out)
+    assert sorted(p.relative_to(out) for p in (out / ARCHIVE_DIR).rglob("*")) == before  # untouched
+    assert core_main(["report", str(runs / "gaifo-s3"), "--out", str(out)]) == 2
+    assert core_main(["report", str(runs / "gaifo-s3"), "--out", str(out), "--drop-archived"]) == 0
+    kept = [m.parent.name for m in (out / ARCHIVE_DIR).rglob("metrics.jsonl")]
+    assert len(kept) == 1 and kept[0].startswith("gaifo-n3-s3-")
+    assert sum("dropped from the archive, as asked" in line for line in (out / RESULTS_FILE).read_text().splitlines()) == 7
+    # a report written where DIR/runs is the user's own run folders neither reads nor replaces them
+    mine = tmp_path / "project" / ARCHIVE_DIR
+    shutil.copytree(runs / "gaifo-s4", mine / "gaifo-s4")
+    for drop in (False, True):
+        with pytest.raises(ArchiveError, match="is not a report's archive"):
+            make_report([runs / "gaifo-s3"], mine.parent, drop_archived=drop)
+    assert sorted(p.name for p in mine.iterdir()) == ["gaifo-s4"] and (mine / "gaifo-s4" / "checkpoint.pt").exists()
+
+
+def test_compact_rows_keep_the_reports_keys_to_six_significant_digits():
+    row = {"iteration": 3, "env_steps": 6144, "normalized_return": 0.123456789, "wall_time_s": 12345.6789,
+           "ppo_entropy": 2.8, "observer_l2_error_expert": 4.0584961821}
+    assert compact_row(row) == {"iteration": 3, "env_steps": 6144, "normalized_return": 0.123457, "wall_time_s": 12345.7,
+                                "observer_l2_error_expert": 4.0585}
+    assert compact_row(compact_row(row)) == compact_row(row)  # a copy's copy is the copy: fingerprints agree
 
 
 def test_paper_numbers_appear_only_beside_the_papers_demo_count(runs):

@@ -243,13 +243,14 @@ def cmd_report(args: argparse.Namespace) -> int:
     """Figures and results.md from run folders (or folders holding run folders, e.g. a sweep's root)."""
     from .report import make_report
 
-    report = make_report(args.run_dirs, Path(args.out), target=args.target)
+    report = make_report(args.run_dirs, Path(args.out), target=args.target, drop_archived=args.drop_archived)
     for note in report.notes:
         _log(f"note: {note}")
     drawn = [name for name, why in report.figures.items() if why is None]
     _log(f"report of {sum(len(r.series.runs) for r in report.rows)} runs in {report.out_dir}: {report.results.name}, "
          f"{', '.join(drawn) or 'no figures'}")
-    print(json.dumps({"results": str(report.results), "figures": {k: str(report.out_dir / k) for k in drawn},
+    print(json.dumps({"results": str(report.results), "archive": str(report.archive),
+                      "figures": {k: str(report.out_dir / k) for k in drawn},
                       "not_drawn": {k: v for k, v in report.figures.items() if v is not None}}))
     return 0
 
@@ -315,8 +316,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     rp = sub.add_parser("report", help="learning curves, demo-count bars, observer error and a results table from run folders")
     rp.add_argument("run_dirs", nargs="+", metavar="RUN_DIR", help="run folders, or folders holding run folders (a sweep's root)")
-    rp.add_argument("--out", required=True, help="folder for learning_curves.png, demo_count.png, observer_l2.png, results.md")
+    rp.add_argument("--out", required=True, help="folder for learning_curves.png, demo_count.png, observer_l2.png, results.md and runs/ (the data)")
     rp.add_argument("--target", type=float, default=0.95, help="normalized return counted as reaching the expert")
+    rp.add_argument("--drop-archived", action="store_true",
+                    help="let runs archived in OUT/runs before, and not among RUN_DIRs, go (default: refuse)")
     rp.set_defaults(func=cmd_report)
     return p
 

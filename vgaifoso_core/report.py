@@ -30,6 +30,7 @@ import numpy as np
 from . import config as config_mod
 from .config import ALGORITHMS, ConfigError, TrainConfig
 from .paper_numbers import PAPER_ENV_STEPS, PAPER_NUM_DEMOS, paper_number
+from .run_archive import ARCHIVE_DIR, check_nothing_dropped, dedupe_runs, write_archive
 from .stats import Curve, Interval, aggregate_curves, first_reaching, iqm, t_interval
 from .sweep_spec import CONFIG_FILE, METRICS_FILE, SUMMARY_FILE, flatten
 
@@ -394,7 +395,7 @@ def fmt_runs(s: Series) -> str:
 
 
 def results_markdown(rows: Sequence[TableRow], notes: Sequence[str], figures: dict[str, str | None], target: float,
-                     sources: Sequence[str]) -> str:
+                     sources: Sequence[str], archived: bool = False) -> str:
     """results.md: a header, the figures, one section per env (controls verdict and the table), notes."""
     n_runs = sum(len(r.series.runs) for r in rows)
     n_incomplete = sum(r.incomplete for r in rows)
@@ -413,6 +414,10 @@ def results_markdown(rows: Sequence[TableRow], notes: Sequence[str], figures: di
         f"or above {target:g}, over the runs that reached it (reached/runs).",
         "",
     ]
+    if archived:
+        lines += [f"The data: `{ARCHIVE_DIR}/` beside this file holds each run's config, summary and metrics rows. "
+                  f"`vgaifoso report THIS_FOLDER/{ARCHIVE_DIR} [NEW_RUNS...] --out THIS_FOLDER` redraws this report "
+                  "(with new runs added).", ""]
     for name, title in ((CURVES_FILE, "Learning curves (Fig. 4), default configs"),
                         (VARIANT_CURVES_FILE, "Learning curves of the config variants, each beside its default"),
                         (DEMO_COUNT_FILE, "Normalized return vs demonstrations (Fig. 3)"),
@@ -657,6 +662,7 @@ class Report:
 
     out_dir: Path
     rows: tuple[TableRow, ...]
+    archive: Path
     # Figure file name -> why it was not drawn (None: drawn).
     figures: dict[str, str | None] = field(default_factory=dict)
     notes: tuple[str, ...] = ()
@@ -666,13 +672,17 @@ class Report:
         return self.out_dir / RESULTS_FILE
 
 
-def make_report(paths: Sequence[str | Path], out_dir: Path, target: float = 0.95) -> Report:
-    """Read the run folders under `paths` and write the three figures and results.md to `out_dir`."""
+def make_report(paths: Sequence[str | Path], out_dir: Path, target: float = 0.95, drop_archived: bool = False) -> Report:
+    """Read the run folders under `paths` and write the figures, results.md and the runs' archive
+    (`run_archive`) to `out_dir`. Refuses (ArchiveError) to drop runs archived there before that
+    `paths` do not hold, unless `drop_archived`."""
     records, notes = find_runs(paths)
     if not records:
         raise ValueError(f"no readable run folders under {', '.join(map(str, paths))}"
                          + (f" ({'; '.join(notes)})" if notes else ""))
+    records, repeated = dedupe_runs(records)
     out_dir = Path(out_dir)
+    notes = [*notes, *repeated, *check_nothing_dropped(records, out_dir, drop_archived)]
     out_dir.mkdir(parents=True, exist_ok=True)
     series = group_runs(records)
     rows = tuple(table_row(s, target) for s in series)
@@ -687,6 +697,7 @@ def make_report(paths: Sequence[str | Path], out_dir: Path, target: float = 0.95
     for name, why in figures.items():
         if why is not None and (out_dir / name).exists():
             (out_dir / name).unlink()  # a figure from an earlier report of other runs would mislead
-    text = results_markdown(rows, notes, figures, target, [str(p) for p in paths])
+    text = results_markdown(rows, notes, figures, target, [str(p) for p in paths], archived=True)
+    archive = write_archive(records, out_dir)
     (out_dir / RESULTS_FILE).write_text(text)
-    return Report(out_dir, rows, figures, tuple(notes))
+    return Report(out_dir, rows, archive, figures, tuple(notes))
