@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import shutil
 import textwrap
@@ -221,6 +222,10 @@ def test_the_shipped_specs_load_and_plan():
     ("hopper_init_log_std", lambda c: c.ppo.init_log_std == -0.5 and c.env.id == "Hopper-v5"),
     ("swimmer_init_log_std", lambda c: c.ppo.init_log_std == -0.5 and c.env.id == "Swimmer-v5"),
     ("idp_vgaifoso_gradient_penalty_1m", lambda c: c.discriminator.gradient_penalty == 10.0 and c.total_steps == 1_000_000),
+    ("swimmer_augment", lambda c: c.observer.augment_shift == 4 and c.env.id == "Swimmer-v5" and c.total_steps == 300_000),
+    # the like-for-like default of the 300k Swimmer option sweeps: the shipped config, nothing changed
+    ("swimmer_300k", lambda c: c == dataclasses.replace(config_mod.load_toml(REPO_ROOT / "configs" / "swimmer.toml"),
+                                                        seed=c.seed, total_steps=300_000)),
 ])
 def test_the_option_specs_turn_their_option_on_for_every_run(name, option):
     plan = plan_runs(load_spec(REPO_ROOT / "configs" / "sweeps" / f"{name}.toml", cwd=REPO_ROOT))
