@@ -12,16 +12,14 @@ import argparse
 
 import numpy as np
 
-from vgaifoso_core.envs import PairedEnv, play_episode
+from vgaifoso_core.envs import play_episodes
 from vgaifoso_core.experts import load_expert
 from vgaifoso_core.trainer import load_run_policy
 
 
 def cart_positions(act, env_cfg, episodes: int, seed: int) -> np.ndarray:
     """The cart's x after each step, over `episodes` deterministic episodes."""
-    with PairedEnv(env_cfg, seed=seed, render=False, for_evaluation=True) as env:
-        played = [play_episode(env, act, seed + ep) for ep in range(episodes)]
-    return np.concatenate([e.states[1:, 0] for e in played])
+    return np.concatenate([e.states[1:, 0] for e in play_episodes(env_cfg, act, episodes, seed)])
 
 
 def main() -> None:

@@ -25,7 +25,7 @@ import torch
 from vgaifoso_core.checkpoint import load_checkpoint
 from vgaifoso_core.demos import StatesPurpose, load_demo_video, load_expert_states
 from vgaifoso_core.discriminator import Discriminator
-from vgaifoso_core.envs import PairedEnv, play_episode
+from vgaifoso_core.envs import play_episodes
 from vgaifoso_core.frames import stacks_to_channels
 from vgaifoso_core.observer import StateObserver
 from vgaifoso_core.trainer import CHECKPOINT_FILE, load_run_policy
@@ -33,8 +33,7 @@ from vgaifoso_core.trainer import CHECKPOINT_FILE, load_run_policy
 
 def rollout(act, env_cfg, episodes: int, seed: int) -> list[tuple[np.ndarray, np.ndarray]]:
     """[(states [T+1, d], frame stacks [T+1, k, H, W, 3])] per episode, with sampled actions."""
-    with PairedEnv(env_cfg, seed=seed, render=True) as env:
-        played = [play_episode(env, act, seed + ep) for ep in range(episodes)]
+    played = play_episodes(env_cfg, act, episodes, seed, render=True, for_evaluation=False)
     return [(e.states, e.stacks(env_cfg.frame_stack)) for e in played]
 
 

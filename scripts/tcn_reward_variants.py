@@ -22,7 +22,7 @@ import numpy as np
 
 from vgaifoso_core.checkpoint import load_checkpoint
 from vgaifoso_core.demos import load_demo_video
-from vgaifoso_core.envs import PairedEnv, play_episode
+from vgaifoso_core.envs import play_episodes
 from vgaifoso_core.tcn import TCNEmbedder
 from vgaifoso_core.trainer import CHECKPOINT_FILE, load_run_policy
 
@@ -40,9 +40,7 @@ def video_variants(frames: np.ndarray, shift: int) -> dict[str, np.ndarray]:
 
 def policy_episodes(act, env_cfg, episodes: int, seed: int) -> list[tuple[np.ndarray, float]]:
     """(frames [T+1, H, W, 3], true return) per episode of the standard env."""
-    with PairedEnv(env_cfg, seed=seed, render=True, for_evaluation=True) as env:
-        played = [play_episode(env, act, seed + ep) for ep in range(episodes)]
-    return [(e.frames, e.total_return) for e in played]
+    return [(e.frames, e.total_return) for e in play_episodes(env_cfg, act, episodes, seed, render=True)]
 
 
 def main() -> None:

@@ -9,7 +9,7 @@ import pytest
 
 from vgaifoso_core.config import EnvConfig
 from vgaifoso_core.envs import (TERMINATION_IGNORED_KEY, IgnoreTermination, PairedEnv, Step, make_env, mujoco_env_ids,
-                                play_episode)
+                                play_episode, play_episodes)
 from vgaifoso_core.frames import stack_indices
 
 HOPPER = EnvConfig(id="Hopper-v5")
@@ -197,6 +197,20 @@ def test_play_episode_stops_after_max_steps_and_without_frames_when_not_renderin
         with pytest.raises(ValueError, match="without rendering"):
             played.stacks(3)
         assert play_episode(env, lambda _s: np.zeros(3), seed=5, max_steps=0).length == 0
+
+
+def test_play_episodes_plays_seed_after_seed_on_an_env_of_its_own() -> None:
+    act = lambda state: np.tanh(state[:3])  # noqa: E731  (deterministic: each episode depends on its seed only)
+    played = play_episodes(HOPPER, act, episodes=3, seed=20)
+    with PairedEnv(HOPPER, seed=20, render=False, for_evaluation=True) as env:
+        by_hand = [play_episode(env, act, seed=20 + ep) for ep in range(3)]
+    assert [e.length for e in played] == [e.length for e in by_hand]
+    assert all(np.array_equal(a.states, b.states) and a.total_return == b.total_return for a, b in zip(played, by_hand))
+    assert len({e.states[0].tobytes() for e in played}) == 3  # three seeds, three starts
+    assert all(e.frames is None for e in played)
+    rendered = play_episodes(HOPPER, act, episodes=1, seed=20, render=True)[0]
+    assert rendered.frames.shape == (rendered.length + 1, HOPPER.frame_height, HOPPER.frame_width, 3)
+    assert np.array_equal(rendered.states, played[0].states)
 
 
 def test_episode_stacks_are_the_stacks_the_env_gave() -> None:

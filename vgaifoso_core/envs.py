@@ -292,3 +292,11 @@ def play_episode(env: PairedEnv, act: Callable[[np.ndarray], np.ndarray], seed: 
             break
     return Episode(states=np.stack(states), frames=None if frame is None else np.stack(frames),
                    total_return=total, length=len(states) - 1, terminated=terminated)
+
+
+def play_episodes(env_cfg: EnvConfig, act: Callable[[np.ndarray], np.ndarray], episodes: int, seed: int,
+                  render: bool = False, for_evaluation: bool = True) -> list[Episode]:
+    """`episodes` episodes of one env made for them, seeds seed, seed+1, ...: evaluation's loop and the
+    analysis scripts'. Rendering only when asked (it is the slow part); the evaluation env by default."""
+    with PairedEnv(env_cfg, seed=seed, render=render, for_evaluation=for_evaluation) as env:
+        return [play_episode(env, act, seed + ep) for ep in range(episodes)]

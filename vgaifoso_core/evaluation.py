@@ -14,7 +14,7 @@ import gymnasium
 import numpy as np
 
 from .config import EnvConfig
-from .envs import PairedEnv, play_episode
+from .envs import PairedEnv, play_episodes
 from .paths import cache_dir
 from .returns import normalized_return
 
@@ -41,8 +41,7 @@ class EvalResult:
 
 def run_episodes(act: ActFn, env_cfg: EnvConfig, episodes: int, seed: int) -> EvalResult:
     """Episodes of the standard env (termination as the env defines it), seeds seed, seed+1, ..."""
-    with PairedEnv(replace(env_cfg, fixed_horizon=False), seed=seed, render=False, for_evaluation=True) as env:
-        played = [play_episode(env, act, seed + ep) for ep in range(episodes)]
+    played = play_episodes(replace(env_cfg, fixed_horizon=False), act, episodes, seed)
     return EvalResult(tuple(e.total_return for e in played), tuple(e.length for e in played))
 
 
