@@ -332,3 +332,17 @@ def test_curve_panels_keep_the_papers_figure_to_defaults_and_put_each_algos_vari
         ("E: control-constant (10 demos)", (constant, horizon, untrained))]
     assert curve_panels([gaifo, constant])[1] == []
     assert [p.series for p in curve_panels([gp, absorbing])[0]] == [(gp, absorbing)]  # no defaults: all of them
+
+
+def test_a_reports_archive_under_docs_is_not_ignored_by_git():
+    """The archive is the data a committed report is redrawn from: .gitignore's run folders are the
+    repository's own runs/, not every folder named runs."""
+    import subprocess
+
+    repo = Path(__file__).resolve().parents[1]
+    if subprocess.run(["git", "-C", str(repo), "rev-parse"], capture_output=True).returncode != 0:
+        pytest.skip("not a git checkout")
+    archived = f"docs/results/swimmer/{ARCHIVE_DIR}/Swimmer-v5/gaifo-n10-s0-0123456789/metrics.jsonl"
+    check = subprocess.run(["git", "-C", str(repo), "check-ignore", archived, "runs/sweeps/x/metrics.jsonl"],
+                           capture_output=True, text=True)
+    assert check.stdout.split() == ["runs/sweeps/x/metrics.jsonl"], check.stderr  # the archive is not ignored
