@@ -189,6 +189,7 @@ def test_a_report_redrawn_from_its_archive_alone_gives_the_same_numbers(runs, tm
     assert len(running) == 1 and not (running[0] / "summary.json").exists()
     assert len(metrics(running[0])) == len(metrics(runs / "gaifo-s6"))
     assert "`runs/` beside this file" in (tmp_path / "first" / RESULTS_FILE).read_text()
+    assert sorted(p.name for p in (tmp_path / "first").iterdir() if p.is_dir()) == [ARCHIVE_DIR]  # no staging left
     moved = shutil.copytree(archive, tmp_path / "elsewhere" / ARCHIVE_DIR)  # the archive alone, away from the runs
     redrawn = make_report([moved], tmp_path / "redrawn")
     assert_same_table(table(first), table(redrawn))
