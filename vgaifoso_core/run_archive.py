@@ -46,13 +46,14 @@ def round_significant(value: float) -> float:
 
 
 def run_fingerprint(record) -> str | None:
-    """Which run a folder holds, the same for its own folder and its archived copy: its env, algo,
-    seed and demo count with its first metrics row (wall time included, so that two runs of one seed
-    differ). None for a run with no rows yet."""
+    """Which run a folder holds, the same for its own folder and its archived copy, running or done:
+    its config's env, algo, seed and demo count with its first metrics row (wall time included, so
+    that two runs of one seed differ). None for a run with no rows yet."""
     if not record.rows:
         return None
     first = json.dumps(compact_row(record.rows[0]), sort_keys=True)
-    text = f"{record.env}|{record.algo}|{record.seed}|{record.num_demos}|{first}"
+    cfg = record.config
+    text = f"{cfg.env.id}|{cfg.algo}|{cfg.seed}|{cfg.num_demos}|{first}"
     return hashlib.sha1(text.encode()).hexdigest()[:10]
 
 
