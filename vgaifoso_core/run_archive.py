@@ -26,7 +26,7 @@ ARCHIVE_DIR = "runs"
 # In every archive: what it is. A folder at DIR/runs without it (the user's own run folders, for a
 # report written with --out at the repository's root) is never read as an archive, nor replaced.
 MARKER_FILE = "report_archive.json"
-# What the report reads of a metrics row, and the two diagnostics the results notes cite.
+# What the report reads of a metrics row, the evaluations' spread, and D's accuracy (the results notes cite it).
 ARCHIVED_KEYS = ("iteration", "env_steps", "wall_time_s", "normalized_return", "eval_mean_return", "eval_std_return",
                  "observer_l2_error_expert", "discriminator_accuracy")
 SIGNIFICANT_DIGITS = 6  # the report prints 3 decimals; 6 significant digits keep them and halve the bytes
