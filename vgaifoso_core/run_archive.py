@@ -69,24 +69,19 @@ def _rank(record) -> tuple[bool, int]:
 def dedupe_runs(records: Sequence) -> tuple[list, list[str]]:
     """One record per run: where a run was read twice (e.g. from its folder and from an archive), the
     one with more rows; and notes on what was left out."""
-    kept: dict[str, object] = {}
-    order: list = []
+    kept: dict[object, object] = {}  # in the order first read; a run without rows is its own (keyed by position)
     pairs = []
-    for record in records:
-        key = run_fingerprint(record)
-        if key is None:
-            order.append(record)
-            continue
-        if key not in kept:
-            kept[key] = record
-            order.append(key)
-            continue
-        best, other = (record, kept[key]) if _rank(record) > _rank(kept[key]) else (kept[key], record)
-        kept[key] = best
-        pairs.append((other, best))
+    for i, record in enumerate(records):
+        key = run_fingerprint(record) or i
+        if key in kept:
+            if _rank(record) <= _rank(kept[key]):
+                pairs.append((record, kept[key]))
+                continue
+            pairs.append((kept[key], record))
+        kept[key] = record
     notes = [f"{len(pairs)} run(s) were read twice (e.g. {pairs[0][0].path} and {pairs[0][1].path}); each counts once, "
              "from the copy with more rows"] if pairs else []
-    return [kept[k] if isinstance(k, str) else k for k in order], notes
+    return list(kept.values()), notes
 
 
 def archived_fingerprints(archive: Path) -> dict[str, Path]:
