@@ -226,6 +226,10 @@ def test_the_shipped_specs_load_and_plan():
     # the like-for-like default of the 300k Swimmer option sweeps: the shipped config, nothing changed
     ("swimmer_300k", lambda c: c == dataclasses.replace(config_mod.load_toml(REPO_ROOT / "configs" / "swimmer.toml"),
                                                         seed=c.seed, total_steps=300_000)),
+    ("swimmer_joint", lambda c: c.observer.joint_weight == 0.5 and c.env.id == "Swimmer-v5" and c.total_steps == 300_000),
+    # the demo-count sweep beside swimmer_300k: only num_demos differs from it
+    ("swimmer_300k_demo_count", lambda c: c.num_demos != 10 and c == dataclasses.replace(
+        config_mod.load_toml(REPO_ROOT / "configs" / "swimmer.toml"), seed=c.seed, total_steps=300_000, num_demos=c.num_demos)),
 ])
 def test_the_option_specs_turn_their_option_on_for_every_run(name, option):
     plan = plan_runs(load_spec(REPO_ROOT / "configs" / "sweeps" / f"{name}.toml", cwd=REPO_ROOT))
