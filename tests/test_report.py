@@ -18,7 +18,8 @@ from vgaifoso_core.demos import StatesPurpose, load_demo_video, load_expert_stat
 from vgaifoso_core.paper_numbers import env_family, paper_number
 from vgaifoso_core.report import (CURVES_FILE, DEMO_COUNT_FILE, OBSERVER_FILE, RESULTS_FILE, VARIANT_CURVES_FILE, RunRecord,
                                   Series, find_runs, group_runs, make_report, results_markdown, table_row)
-from vgaifoso_core.run_archive import ARCHIVE_DIR, ARCHIVED_KEYS, ArchiveError, compact_row, dedupe_runs
+from vgaifoso_core.run_archive import (ARCHIVE_DIR, ARCHIVED_KEYS, MAX_SLUG, ArchiveError, compact_row, dedupe_runs,
+                                       variant_slug)
 from vgaifoso_core.trainer import ImitationTrainer
 
 T975 = {1: 12.7062047, 2: 4.3026527, 3: 3.1824463}  # Student t, two-sided 95%, by degrees of freedom
@@ -188,6 +189,9 @@ def test_a_report_redrawn_from_its_archive_alone_gives_the_same_numbers(runs, tm
     running = [c for c in copies if c.name.startswith("gaifo-n3-s6-")]
     assert len(running) == 1 and not (running[0] / "summary.json").exists()
     assert len(metrics(running[0])) == len(metrics(runs / "gaifo-s6"))
+    # the config variant's copy says its variant in its name; the default run of the same seed does not
+    seed3 = sorted(c.name.rsplit("-", 1)[0] for c in copies if c.name.startswith("gaifo-n3-s3"))
+    assert seed3 == ["gaifo-n3-s3", "gaifo-n3-s3-discriminator.gradient_penalty=10.0"]
     assert "`runs/` beside this file" in (tmp_path / "first" / RESULTS_FILE).read_text()
     assert sorted(p.name for p in (tmp_path / "first").iterdir() if p.is_dir()) == [ARCHIVE_DIR]  # no staging left
     moved = shutil.copytree(archive, tmp_path / "elsewhere" / ARCHIVE_DIR)  # the archive alone, away from the runs
@@ -239,6 +243,12 @@ def test_redrawing_from_fewer_runs_refuses_to_drop_archived_ones_unless_told(run
         with pytest.raises(ArchiveError, match="is not a report's archive"):
             make_report([runs / "gaifo-s3"], mine.parent, drop_archived=drop)
     assert sorted(p.name for p in mine.iterdir()) == ["gaifo-s4"] and (mine / "gaifo-s4" / "checkpoint.pt").exists()
+
+
+def test_variant_slugs_are_folder_name_safe_and_bounded():
+    assert variant_slug("discriminator.gradient_penalty=10.0") == "discriminator.gradient_penalty=10.0"
+    assert variant_slug("a.b=1, c=x y/z") == "a.b=1+c=x_y_z"
+    assert len(variant_slug(", ".join(f"key{i}=value" for i in range(40)))) == MAX_SLUG
 
 
 def test_compact_rows_keep_the_reports_keys_to_six_significant_digits():

@@ -16,8 +16,9 @@ from __future__ import annotations
 
 import hashlib
 import json
+import re
 import shutil
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 from .sweep_spec import CONFIG_FILE, METRICS_FILE, SUMMARY_FILE
@@ -29,6 +30,7 @@ MARKER_FILE = "report_archive.json"
 # What the report reads of a metrics row, the evaluations' spread, and D's accuracy (the results notes cite it).
 ARCHIVED_KEYS = ("iteration", "env_steps", "wall_time_s", "normalized_return", "eval_mean_return", "eval_std_return",
                  "observer_l2_error_expert", "discriminator_accuracy")
+MAX_SLUG = 96  # a variant's part of an archived folder's name, well under the file systems' 255
 SIGNIFICANT_DIGITS = 6  # the report prints 3 decimals; 6 significant digits keep them and halve the bytes
 
 
@@ -57,9 +59,19 @@ def run_fingerprint(record) -> str | None:
     return hashlib.sha1(text.encode()).hexdigest()[:10]
 
 
-def archive_name(record) -> str:
-    """A run's folder in the archive, readable and unique: ENV/ALGO-nDEMOS-sSEED-FINGERPRINT."""
-    return f"{record.env}/{record.algo}-n{record.num_demos}-s{record.seed}-{run_fingerprint(record)}"
+def archive_name(record, variant: str = "") -> str:
+    """A run's folder in the archive, readable and unique: ENV/ALGO-nDEMOS-sSEED[-VARIANT]-FINGERPRINT,
+    VARIANT being the report's label of its config variant (`variant_slug`), so that the folders of a
+    default run and of an option's run of one seed tell apart by name, not only by their config.toml."""
+    tag = f"-{variant_slug(variant)}" if variant else ""
+    return f"{record.env}/{record.algo}-n{record.num_demos}-s{record.seed}{tag}-{run_fingerprint(record)}"
+
+
+def variant_slug(variant: str) -> str:
+    """A variant label as a folder-name part: 'a.b=1, c=x y' -> 'a.b=1+c=x_y', cut to MAX_SLUG characters
+    (the fingerprint after it keeps names unique)."""
+    joined = "+".join(part.strip() for part in variant.split(","))
+    return re.sub(r"[^A-Za-z0-9._=+-]", "_", joined)[:MAX_SLUG]
 
 
 def _rank(record) -> tuple[bool, int]:
@@ -109,9 +121,10 @@ def check_nothing_dropped(records: Sequence, out_dir: Path, drop_archived: bool)
     return [f"dropped from the archive, as asked: {name}" for name in dropped]
 
 
-def write_archive(records: Sequence, out_dir: Path) -> Path:
+def write_archive(records: Sequence, out_dir: Path, variants: Mapping[int, str] | None = None) -> Path:
     """DIR/runs/ holding exactly `records` (runs without rows left out), written beside the old one and
-    swapped in whole, so that an archive read as an input is complete until the new one is."""
+    swapped in whole, so that an archive read as an input is complete until the new one is. `variants`:
+    id(record) -> its config variant's label, for the folder names."""
     archive = Path(out_dir) / ARCHIVE_DIR
     staging = archive.with_name(ARCHIVE_DIR + ".new")
     shutil.rmtree(staging, ignore_errors=True)
@@ -121,7 +134,7 @@ def write_archive(records: Sequence, out_dir: Path) -> Path:
     for record in records:
         if not record.rows:
             continue
-        folder = staging / archive_name(record)
+        folder = staging / archive_name(record, (variants or {}).get(id(record), ""))
         folder.mkdir(parents=True)
         (folder / CONFIG_FILE).write_bytes((Path(record.path) / CONFIG_FILE).read_bytes())
         if record.summary is not None:
