@@ -121,10 +121,10 @@ def check_nothing_dropped(records: Sequence, out_dir: Path, drop_archived: bool)
     return [f"dropped from the archive, as asked: {name}" for name in dropped]
 
 
-def write_archive(records: Sequence, out_dir: Path, variants: Mapping[int, str] | None = None) -> Path:
+def write_archive(records: Sequence, out_dir: Path, variants: Mapping[int, str]) -> Path:
     """DIR/runs/ holding exactly `records` (runs without rows left out), written beside the old one and
     swapped in whole, so that an archive read as an input is complete until the new one is. `variants`:
-    id(record) -> its config variant's label, for the folder names."""
+    id(record) -> its config variant's label, for the folder names (a default run: absent or '')."""
     archive = Path(out_dir) / ARCHIVE_DIR
     staging = archive.with_name(ARCHIVE_DIR + ".new")
     shutil.rmtree(staging, ignore_errors=True)
@@ -134,7 +134,7 @@ def write_archive(records: Sequence, out_dir: Path, variants: Mapping[int, str] 
     for record in records:
         if not record.rows:
             continue
-        folder = staging / archive_name(record, (variants or {}).get(id(record), ""))
+        folder = staging / archive_name(record, variants.get(id(record), ""))
         folder.mkdir(parents=True)
         (folder / CONFIG_FILE).write_bytes((Path(record.path) / CONFIG_FILE).read_bytes())
         if record.summary is not None:
