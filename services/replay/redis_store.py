@@ -223,13 +223,17 @@ class RedisStore(ReplayStore):
         stored = 0
         for start in range(0, len(records), _SCRIPT_ROWS):
             chunk = slice(start, start + _SCRIPT_ROWS)
-            stored += self._call("put", lambda: self._put_chunk(sig, records[chunk], blobs[chunk]))
+            sent: set[int] = set()
+            stored += self._call("put", lambda: self._put_chunk(sig, records[chunk], blobs[chunk], sent))
         return stored
 
-    def _put_chunk(self, sig: str, records: list[StepRecord], blobs: list[bytes]) -> int:
+    def _put_chunk(self, sig: str, records: list[StepRecord], blobs: list[bytes], sent: set[int]) -> int:
         """Both round trips of one put; retried whole, so a retry re-reads what the first try stored.
         One writer per worker id (a restarted worker continues the dead one's seq), so no other put
-        can store this worker's seqs between the two round trips."""
+        can store this worker's seqs between the two round trips. `sent`: indices of the records an
+        earlier try queued in its transaction; when the server applied it but the reply was lost (the
+        connection dropped after EXEC), the retry finds them stored and still counts them as stored
+        by this put, which is what callers sum as records written."""
         workers = sorted({rec.worker_id for rec in records})
         members = [self._member(rec.key) for rec in records]
         names = [self._record_prefix + member for member in members]
@@ -247,14 +251,16 @@ class RedisStore(ReplayStore):
         if held is not None and held.decode() != sig:
             raise ValueError(f"store holds {held.decode()} records, batch has {sig}")
         last = {w: -1 if v is None else int(v) for w, v in zip(workers, latest)}
-        fresh = []
-        for rec, member, blob, found in zip(records, members, blobs, exists):
+        fresh, fresh_index, stored_by_earlier_try = [], [], 0
+        for i, (rec, member, blob, found) in enumerate(zip(records, members, blobs, exists)):
             if rec.seq <= last[rec.worker_id]:
-                continue  # stored by an earlier try of this put
+                stored_by_earlier_try += i in sent  # else a duplicate of an earlier put: not counted
+                continue
             if found:
                 raise ValueError(f"record {member} already stored with another seq: episode ids must be unique")
             last[rec.worker_id] = rec.seq
             fresh.append((rec, member, blob))
+            fresh_index.append(i)
         pipe = self._client.pipeline(transaction=True)
         args: list[Any] = [self.capacity, max(len(fresh), 1024), sig, self._record_prefix]
         if fresh:
@@ -266,6 +272,7 @@ class RedisStore(ReplayStore):
                 rows += [member, str(rec.worker_id), str(rec.seq), str(len(blob))]
             args.append(msgpack.packb(rows, use_bin_type=True))
         self._index_script(keys=self._keys, args=args, client=pipe)
+        sent.update(fresh_index)
         try:
             evicted, size = pipe.execute()[-1]
         except redis.exceptions.ExecAbortError as err:  # a queued command was refused: nothing was applied
@@ -274,7 +281,7 @@ class RedisStore(ReplayStore):
             raise
         while int(size) > self.capacity:  # capacity lowered since the last writer: evict the rest
             evicted, size = self._index_script(keys=self._keys, args=args[:4])
-        return len(fresh)
+        return len(fresh) + stored_by_earlier_try
 
     def clear(self) -> None:
         def wipe() -> None:

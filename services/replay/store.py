@@ -137,7 +137,8 @@ class ReplayStore(ABC):
     @abstractmethod
     def put(self, records: Sequence[StepRecord]) -> int:
         """Store a batch (atomically; Redis: per 512 records) and evict the oldest beyond capacity;
-        returns the number of records newly stored (duplicates not counted). A bad batch (wrong
+        returns the number of records this call newly stored (duplicates of earlier puts not counted;
+        those of a retry whose first try was applied but unanswered are counted). A bad batch (wrong
         run id, seqs not increasing, a reused episode key, another frame shape) raises ValueError
         and stores nothing of it (Redis: of the 512-record chunk found bad on the server)."""
 

@@ -8,6 +8,7 @@ import msgpack
 import numpy as np
 import pytest
 from replay_fixtures import redis_launcher, redis_server  # noqa: F401  (pytest fixtures)
+from lost_reply_relay import LostReplyRelay
 from replay_helpers import PASSWORD, free_port, fresh_run_id, interleaved, step_record
 
 from services.replay import (
@@ -156,6 +157,28 @@ def test_survives_a_server_restart(redis_launcher):
     finally:
         store.close()
         server.stop()
+
+
+def test_put_whose_reply_was_lost_counts_what_its_transaction_stored(redis_server):
+    """The connection drops after the server applied a put's transaction but before its reply came:
+    the retried put finds the records stored, stores nothing twice, and still returns them as written
+    by this put (the rollout workers' records_written; a fault test once counted 145 records short)."""
+    relay = LostReplyRelay(redis_server.port)
+    store = RedisStore(relay.url(PASSWORD), fresh_run_id(), 1000, backoff_s=0.01)
+    try:
+        records = interleaved(store.run_id, 30)
+        assert store.put(records[:10]) == 10
+        relay.arm()
+        assert store.put(records[10:]) == len(records) - 10
+        assert relay.replies_dropped == 1
+        assert len(store) == len(records)
+        assert store.put(records[5:]) == 0  # a later put of the same records: duplicates, not counted
+        held = store.get_records([r.key for r in records])
+        assert [r.seq for r in held] == [r.seq for r in records]
+    finally:
+        store.clear()
+        store.close()
+        relay.close()
 
 
 def test_restart_with_append_only_file_keeps_records(redis_launcher):
