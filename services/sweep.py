@@ -8,7 +8,8 @@ train command as a subprocess, at most as many at once as the cluster fits (`--p
 it); `--serial` runs them one after another from this process, without Ray.
 
 A rerun of the same spec skips complete runs (summary.json), resumes interrupted ones
-(checkpoint.pt without summary.json) with `vgaifoso train --resume`, and starts the rest. A failed
+(checkpoint.pt without summary.json) with `vgaifoso train --resume`, and starts the rest; a run
+that another process is training now (its folder's lock is held) is left alone. A failed
 run does not stop the others: the sweep prints which failed with the path of its log, and exits 1.
 Every run's output goes to `train.log` in its folder. A lock file (`<root>/.sweep.lock`) keeps a
 second sweep on this machine from running the same root at the same time.
@@ -31,6 +32,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from vgaifoso_core import config as config_mod
+from vgaifoso_core.run_lock import busy_message, busy_pid
 from vgaifoso_core.sweep_spec import (LOG_FILE, SUMMARY_FILE, SWEEP_CONFIG_FILE, PlannedRun, RunStatus, SpecError,
                                       SweepSpec, load_spec, move_aside_partial, plan_runs)
 
@@ -303,7 +305,8 @@ def run_sweep(spec: SweepSpec, serial: bool = False, address: str | None = None,
     total = len(jobs)
     counts = {s: sum(j.run.status is s for j in jobs) for s in RunStatus}
     log(f"sweep of {total} run{'s' if total != 1 else ''} under {spec.root}: {counts[RunStatus.COMPLETE]} complete, "
-        f"{counts[RunStatus.INTERRUPTED]} interrupted, {counts[RunStatus.PARTIAL]} partial, {counts[RunStatus.NEW]} new")
+        f"{counts[RunStatus.INTERRUPTED]} interrupted, {counts[RunStatus.PARTIAL]} partial, {counts[RunStatus.NEW]} new"
+        + (f", {counts[RunStatus.RUNNING]} running in other processes" if counts[RunStatus.RUNNING] else ""))
     for job in jobs:
         if job.run.config_changes:
             shown = "; ".join(job.run.config_changes[:3]) + ("; ..." if len(job.run.config_changes) > 3 else "")
@@ -321,6 +324,10 @@ def run_sweep(spec: SweepSpec, serial: bool = False, address: str | None = None,
             norm = "-" if job.normalized_return is None else f"{job.normalized_return:.3f}"
             log(f"{tag(job)} skipped  {job.run.name}: complete (normalized return {norm}, "
                 f"trained {job.wall_s:.0f} s)")
+        elif job.run.status is RunStatus.RUNNING:
+            job.outcome = "left to its other process"
+            log(f"{tag(job)} skipped  {job.run.name}: {busy_message(job.run.run_dir, busy_pid(job.run.run_dir) or '?')}; "
+                "rerun the sweep after it")
         else:
             todo.append(job)
 

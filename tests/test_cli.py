@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -10,6 +11,7 @@ from pathlib import Path
 import pytest
 
 from vgaifoso_core.demos import states_path_for
+from vgaifoso_core.run_lock import hold_run_lock
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -83,6 +85,16 @@ def test_train_refuses_to_overwrite_a_run(small_run, ip_demos):
                     "--out", str(run), check=False)
     assert proc.returncode == 2 and "already holds a run" in proc.stderr
     assert (run / "checkpoint.pt").read_bytes() == before
+
+
+def test_train_resume_of_a_run_another_process_trains_is_refused(small_run):
+    """Two writers would interleave metrics rows and overwrite checkpoints: the second one stops at once."""
+    run, _, _ = small_run
+    files = {p.name: p.read_bytes() for p in run.iterdir() if p.is_file()}
+    with hold_run_lock(run):  # this test process stands in for the training that holds it
+        proc = vgaifoso("train", "--resume", str(run), "--total-steps", "1024", check=False)
+    assert proc.returncode == 2 and f"being trained by another process (pid {os.getpid()})" in proc.stderr
+    assert {p.name: p.read_bytes() for p in run.iterdir() if p.is_file()} == files
 
 
 @pytest.mark.parametrize("args, phrase", [

@@ -21,6 +21,7 @@ from .config import ConfigError, EnvConfig, TrainConfig
 from .demos import DemoError, StatesPurpose, load_demo_video, load_expert_states, save_demos, states_path_for
 from .divergence import TrainingDiverged
 from .paths import REPO_ROOT, cache_dir, safe_name
+from .run_lock import hold_run_lock
 from .sweep_spec import RUN_FILE, run_engine
 
 EXPERT_CONFIGS = REPO_ROOT / "configs" / "experts"
@@ -148,15 +149,33 @@ def budget_extension_warning(old: TrainConfig, new: TrainConfig, iteration: int)
 
 
 def cmd_train(args: argparse.Namespace, engine_factory=None, listeners=None, engine_kind: str = "serial") -> int:
-    """Train (or resume) one run. The services CLI passes the Ray engine and the metrics exporter."""
-    from .checkpoint import load_checkpoint
+    """Train (or resume) one run. The services CLI passes the Ray engine and the metrics exporter.
+    The run folder is locked from before its first read to the end (vgaifoso_core/run_lock.py)."""
     from .envs import make_env
+
+    new_cfg = None
+    if getattr(args, "resume", None):
+        out = Path(args.resume)
+        if not out.is_dir():
+            raise _not_a_run(out)
+    else:
+        new_cfg = _with_overrides(_load_config(args.config), args)
+        make_env(new_cfg.env).close()
+        out = Path(args.out) if args.out else \
+            REPO_ROOT / "runs" / f"{new_cfg.algo}-{new_cfg.env.id}-s{new_cfg.seed}-{time.strftime('%Y%m%d-%H%M%S')}"
+    with hold_run_lock(out):
+        return _train(args, out, new_cfg, engine_factory, listeners, engine_kind)
+
+
+def _train(args: argparse.Namespace, out: Path, new_cfg: TrainConfig | None, engine_factory, listeners,
+           engine_kind: str) -> int:
+    """cmd_train's body, under the folder's lock: a new run of new_cfg, or (None) a resume of `out`."""
+    from .checkpoint import load_checkpoint
     from .reporting import plot_learning_curve, side_by_side_video
     from .trainer import CHECKPOINT_FILE, ImitationTrainer
 
-    resume = getattr(args, "resume", None)
+    resume = new_cfg is None
     if resume:
-        out = Path(resume)
         run = json.loads((out / RUN_FILE).read_text()) if (out / RUN_FILE).is_file() else None
         if run is None or not (out / CHECKPOINT_FILE).is_file():
             raise _not_a_run(out)
@@ -184,9 +203,7 @@ def cmd_train(args: argparse.Namespace, engine_factory=None, listeners=None, eng
                              f"resume it {'with --serial' if run['engine'] == 'serial' else 'without --serial'}")
         demos_path = Path(run["demos"])
     else:
-        cfg = _with_overrides(_load_config(args.config), args)
-        make_env(cfg.env).close()
-        out = Path(args.out) if args.out else REPO_ROOT / "runs" / f"{cfg.algo}-{cfg.env.id}-s{cfg.seed}-{time.strftime('%Y%m%d-%H%M%S')}"
+        cfg = new_cfg
         if (out / CHECKPOINT_FILE).exists():
             raise ValueError(f"{out} already holds a run; choose another --out or --resume it (nothing was overwritten)")
         demos_path = Path(args.demos) if args.demos else default_demos(cfg.env)

@@ -54,6 +54,7 @@ from typing import Any
 from . import config as config_mod
 from .config import ALGORITHMS, ConfigError, TrainConfig, read_toml
 from .paths import safe_name
+from .run_lock import busy_pid
 
 SHIPPED_DEMO_EPISODES = 20  # what the default (shipped-expert) demo recording holds: vgaifoso_core.cli.DEFAULT_DEMO_EPISODES
 SUMMARY_FILE = "summary.json"  # the trainer's names (vgaifoso_core.trainer); repeated to keep this module light
@@ -345,6 +346,9 @@ class RunStatus(str, enum.Enum):
     PARTIAL = "partial"
     # Nothing there yet: started.
     NEW = "new"
+    # A live process holds the folder's lock (a `vgaifoso train` started by hand, or by another
+    # sweep): left alone, whatever its files say.
+    RUNNING = "running"
 
 
 @dataclass(frozen=True)
@@ -373,6 +377,8 @@ class PlannedRun:
 
 def run_status(run_dir: Path) -> RunStatus:
     run_dir = Path(run_dir)
+    if busy_pid(run_dir) is not None:
+        return RunStatus.RUNNING
     if (run_dir / SUMMARY_FILE).is_file():
         return RunStatus.COMPLETE
     if (run_dir / CHECKPOINT_FILE).is_file():

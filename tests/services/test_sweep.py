@@ -18,6 +18,7 @@ from conftest import tiny_config
 from services.cli import main as cli_main
 from services.sweep import Job, SweepLock, prepare, ray_capacity, run_sweep
 from vgaifoso_core import config as config_mod
+from vgaifoso_core.run_lock import hold_run_lock
 from vgaifoso_core.sweep_spec import SWEEP_CONFIG_FILE, RunStatus, load_spec, plan_runs
 
 IP = "InvertedPendulum-v5"
@@ -138,6 +139,24 @@ def test_killed_runs_resume_or_start_over(tmp_path, ip_demos):
     assert len(aborted.read_text().splitlines()) == killed_rows  # moved aside, not deleted
     assert any("killed before its first checkpoint" in line for line in lines)
     assert [j.outcome for j in run_sweep(spec, serial=True, log=lambda _l: None)] == ["skipped", "skipped"]
+
+
+def test_a_run_another_process_trains_is_left_alone(tmp_path, ip_demos):
+    """A run started by hand into the sweep's folder (or by another sweep) holds its folder's lock: the
+    sweep plans it as running and touches nothing of it, whatever its files say."""
+    spec = load_spec(write_spec(tmp_path, ip_demos, 'algos = ["gaifo"]\nnum_demos = [3]\nseeds = [0]\n'))
+    run_dir = plan_runs(spec)[0].run_dir
+    run_dir.mkdir(parents=True)
+    (run_dir / "checkpoint.pt").write_bytes(b"being written")  # would read as interrupted
+    lines: list[str] = []
+    with hold_run_lock(run_dir):
+        assert [p.status for p in plan_runs(spec)] == [RunStatus.RUNNING]
+        done = run_sweep(spec, serial=True, log=lines.append)
+    assert [j.outcome for j in done] == ["left to its other process"]
+    assert "1 running in other processes" in lines[0]
+    assert any(f"being trained by another process (pid {os.getpid()})" in line for line in lines)
+    assert sorted(p.name for p in run_dir.iterdir()) == ["checkpoint.pt"]  # no train.log, no sweep config
+    assert plan_runs(spec)[0].status is RunStatus.INTERRUPTED  # once it is let go
 
 
 def test_ray_capacity():
