@@ -7,8 +7,8 @@ import time
 import msgpack
 import numpy as np
 import pytest
-from replay_fixtures import redis_launcher, redis_server  # noqa: F401  (pytest fixtures)
 from lost_reply_relay import LostReplyRelay
+from replay_fixtures import redis_launcher, redis_server  # noqa: F401  (pytest fixtures)
 from replay_helpers import PASSWORD, free_port, fresh_run_id, interleaved, step_record
 
 from services.replay import (
