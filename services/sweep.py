@@ -326,7 +326,7 @@ def run_sweep(spec: SweepSpec, serial: bool = False, address: str | None = None,
                 f"trained {job.wall_s:.0f} s)")
         elif job.run.status is RunStatus.RUNNING:
             job.outcome = "left to its other process"
-            log(f"{tag(job)} skipped  {job.run.name}: {busy_message(job.run.run_dir, busy_pid(job.run.run_dir) or '?')}; "
+            log(f"{tag(job)} skipped  {job.run.name}: {busy_message(job.run.run_dir, busy_pid(job.run.run_dir))}; "
                 "rerun the sweep after it")
         else:
             todo.append(job)

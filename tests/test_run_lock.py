@@ -1,4 +1,5 @@
-"""The run folder's lock: one writer at a time, released by the kernel when its holder dies."""
+"""The run folder's lock: one writer at a time, released by the kernel when its holder dies, and
+taking it writes nothing into the folder."""
 
 from __future__ import annotations
 
@@ -10,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from vgaifoso_core.run_lock import LOCK_FILE, RunBusyError, busy_pid, hold_run_lock
+from vgaifoso_core.run_lock import RunBusyError, busy_pid, hold_run_lock
 
 HOLD = "import sys, time; from vgaifoso_core.run_lock import hold_run_lock\n" \
        "with hold_run_lock(sys.argv[1]):\n    print('held', flush=True); time.sleep(600)\n"
@@ -20,13 +21,14 @@ def test_a_held_folder_refuses_a_second_holder_and_is_free_after(tmp_path):
     run = tmp_path / "run"
     assert busy_pid(run) is None and not run.exists()  # checking does not make the folder
     with hold_run_lock(run):
-        assert busy_pid(run) == str(os.getpid())
+        assert busy_pid(run) == os.getpid()
+        (run / "metrics.jsonl").write_text("{}\n")
+        stat = run.stat()
         with pytest.raises(RunBusyError, match=f"being trained by another process \\(pid {os.getpid()}\\)"):
             with hold_run_lock(run):
                 pass
-        (run / "metrics.jsonl").write_text("{}\n")
-    assert busy_pid(run) is None and not (run / LOCK_FILE).exists()
-    assert (run / "metrics.jsonl").is_file()  # a folder with files stays
+        assert run.stat().st_mtime_ns == stat.st_mtime_ns and os.listdir(run) == ["metrics.jsonl"]
+    assert busy_pid(run) is None and os.listdir(run) == ["metrics.jsonl"]  # a folder with files stays
     with hold_run_lock(tmp_path / "failed"):
         pass
     assert not (tmp_path / "failed").exists()  # one this lock made and nothing was written to goes
@@ -38,14 +40,13 @@ def test_a_sigkilled_holder_leaves_the_folder_free_at_once(tmp_path):
                               cwd=Path(__file__).resolve().parents[1])
     try:
         assert holder.stdout.readline().strip() == "held"
-        assert busy_pid(run) == str(holder.pid)
+        assert busy_pid(run) == holder.pid
         with pytest.raises(RunBusyError, match=f"pid {holder.pid}"):
             with hold_run_lock(run):
                 pass
     finally:
         holder.send_signal(signal.SIGKILL)
         holder.wait()
-    assert (run / LOCK_FILE).exists()  # a kill leaves the file, but not the lock
-    assert busy_pid(run) is None
+    assert busy_pid(run) is None  # nothing to clear
     with hold_run_lock(run):
-        assert busy_pid(run) == str(os.getpid())
+        assert busy_pid(run) == os.getpid()
