@@ -29,9 +29,9 @@ def test_a_held_folder_refuses_a_second_holder_and_is_free_after(tmp_path):
                 pass
         assert run.stat().st_mtime_ns == stat.st_mtime_ns and os.listdir(run) == ["metrics.jsonl"]
     assert busy_pid(run) is None and os.listdir(run) == ["metrics.jsonl"]  # a folder with files stays
-    with hold_run_lock(tmp_path / "failed"):
+    with hold_run_lock(tmp_path / "new" / "failed"):
         pass
-    assert not (tmp_path / "failed").exists()  # one this lock made and nothing was written to goes
+    assert os.listdir(tmp_path) == ["run"]  # the folders this lock made and nothing was written to go
 
 
 def test_a_sigkilled_holder_leaves_the_folder_free_at_once(tmp_path):

@@ -61,11 +61,11 @@ def busy_message(run_dir: Path, pid: int | None) -> str:
 
 @contextlib.contextmanager
 def hold_run_lock(run_dir: Path) -> Iterator[None]:
-    """Hold the folder's lock for the block (the folder is made if missing, and removed again if it is
-    left empty: a new run that fails its checks leaves nothing); RunBusyError at once if another
+    """Hold the folder's lock for the block (the folder and missing parents are made, and removed again
+    if left empty: a new run that fails its checks leaves nothing); RunBusyError at once if another
     process holds it."""
     run_dir = Path(run_dir)
-    made = not run_dir.exists()
+    made = [folder for folder in (run_dir, *run_dir.parents) if not folder.exists()]  # innermost first
     run_dir.mkdir(parents=True, exist_ok=True)
     fd = os.open(run_dir, os.O_RDONLY | os.O_DIRECTORY)
     try:
@@ -76,6 +76,8 @@ def hold_run_lock(run_dir: Path) -> Iterator[None]:
         yield
     finally:
         os.close(fd)
-        if made:
-            with contextlib.suppress(OSError):
-                run_dir.rmdir()  # only if empty
+        for folder in made:
+            try:
+                folder.rmdir()  # only if empty
+            except OSError:
+                break
