@@ -251,7 +251,7 @@ class RedisStore(ReplayStore):
         if held is not None and held.decode() != sig:
             raise ValueError(f"store holds {held.decode()} records, batch has {sig}")
         last = {w: -1 if v is None else int(v) for w, v in zip(workers, latest)}
-        fresh, fresh_index, stored_by_earlier_try = [], [], 0
+        fresh, stored_by_earlier_try = [], 0
         for i, (rec, member, blob, found) in enumerate(zip(records, members, blobs, exists)):
             if rec.seq <= last[rec.worker_id]:
                 stored_by_earlier_try += i in sent  # else a duplicate of an earlier put: not counted
@@ -259,20 +259,19 @@ class RedisStore(ReplayStore):
             if found:
                 raise ValueError(f"record {member} already stored with another seq: episode ids must be unique")
             last[rec.worker_id] = rec.seq
-            fresh.append((rec, member, blob))
-            fresh_index.append(i)
+            fresh.append((i, rec, member, blob))
         pipe = self._client.pipeline(transaction=True)
         args: list[Any] = [self.capacity, max(len(fresh), 1024), sig, self._record_prefix]
         if fresh:
             rows: list[str] = []
-            for rec, member, blob in fresh:
+            for _, rec, member, blob in fresh:
                 # A SET per record, not one MSET: hiredis packs a command of many large arguments
                 # several times slower than the same bytes as separate commands.
                 pipe.set(self._record_prefix + member, blob)
                 rows += [member, str(rec.worker_id), str(rec.seq), str(len(blob))]
             args.append(msgpack.packb(rows, use_bin_type=True))
         self._index_script(keys=self._keys, args=args, client=pipe)
-        sent.update(fresh_index)
+        sent.update(i for i, *_ in fresh)
         try:
             evicted, size = pipe.execute()[-1]
         except redis.exceptions.ExecAbortError as err:  # a queued command was refused: nothing was applied
