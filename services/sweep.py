@@ -32,7 +32,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from vgaifoso_core import config as config_mod
-from vgaifoso_core.run_lock import busy_message, busy_pid
+from vgaifoso_core.run_lock import busy_message
 from vgaifoso_core.sweep_spec import (LOG_FILE, SUMMARY_FILE, SWEEP_CONFIG_FILE, PlannedRun, RunStatus, SpecError,
                                       SweepSpec, load_spec, move_aside_partial, plan_runs)
 
@@ -326,7 +326,7 @@ def run_sweep(spec: SweepSpec, serial: bool = False, address: str | None = None,
                 f"trained {job.wall_s:.0f} s)")
         elif job.run.status is RunStatus.RUNNING:
             job.outcome = "left to its other process"
-            log(f"{tag(job)} skipped  {job.run.name}: {busy_message(job.run.run_dir, busy_pid(job.run.run_dir))}; "
+            log(f"{tag(job)} skipped  {job.run.name}: {busy_message(job.run.run_dir, job.run.holder_pid)}; "
                 "rerun the sweep after it")
         else:
             todo.append(job)

@@ -369,6 +369,8 @@ class PlannedRun:
     engine: str | None = None
     # Where the folder's saved config differs from the spec's (the folder's wins: it is skipped or resumed as is).
     config_changes: tuple[str, ...] = ()
+    # For a running run: the pid of the process holding its folder (-1: it could not be told).
+    holder_pid: int | None = None
 
     @property
     def name(self) -> str:
@@ -376,9 +378,8 @@ class PlannedRun:
 
 
 def run_status(run_dir: Path) -> RunStatus:
+    """What the folder's files say (whether a process holds it is plan_runs' to ask)."""
     run_dir = Path(run_dir)
-    if busy_pid(run_dir) is not None:
-        return RunStatus.RUNNING
     if (run_dir / SUMMARY_FILE).is_file():
         return RunStatus.COMPLETE
     if (run_dir / CHECKPOINT_FILE).is_file():
@@ -402,14 +403,16 @@ def plan_runs(spec: SweepSpec) -> list[PlannedRun]:
     for env, algo, k, seed in spec.points():
         run_dir = spec.run_dir(env, algo, k, seed)
         cfg = run_config(spec, env, algo, k, seed)
-        status = run_status(run_dir)
+        holder = busy_pid(run_dir)
+        status = RunStatus.RUNNING if holder is not None else run_status(run_dir)
         engine, changes = None, ()
         if status in (RunStatus.COMPLETE, RunStatus.INTERRUPTED):
             saved = _saved_config(run_dir)
             changes = tuple(config_differences(saved, cfg)) if saved is not None else ("config.toml unreadable",)
         if status is RunStatus.INTERRUPTED:
             engine = run_engine(run_dir)
-        planned.append(PlannedRun(env, algo, k, seed, run_dir, cfg, spec.demos.get(env), status, engine, changes))
+        planned.append(PlannedRun(env, algo, k, seed, run_dir, cfg, spec.demos.get(env), status, engine, changes,
+                                  holder))
     return planned
 
 
