@@ -170,8 +170,9 @@ def prepare(jobs: Sequence[Job], log: Callable[[str], None]) -> None:
     """Give each run to start its config file and demo file; runs to resume need neither.
 
     The shipped expert's demos are recorded here, once per env and frame setup, before any run
-    starts (several runs recording the same cached file at once would race), and each env's random
-    return is measured into the cache for the same reason. A run whose demos cannot be had fails alone."""
+    starts (runs starting together would otherwise wait on each other's recording, in turn on the
+    cache's lock), and each env's random return is measured into the cache for the same reason. A run
+    whose demos cannot be had fails alone."""
     from vgaifoso_core.cli import default_demos
     from vgaifoso_core.evaluation import random_return
 
@@ -180,8 +181,7 @@ def prepare(jobs: Sequence[Job], log: Callable[[str], None]) -> None:
     for job in jobs:
         run = job.run
         if run.env not in measured:
-            # Measured (and cached) once here: runs starting together would each measure it and write
-            # the same cache file at once.
+            # Measured (and cached) once here: runs starting together would each wait for it.
             measured.add(run.env)
             try:
                 random_return(run.config.env)

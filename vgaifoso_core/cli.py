@@ -20,7 +20,7 @@ from .checkpoint import CheckpointError
 from .config import ConfigError, EnvConfig, TrainConfig
 from .demos import DemoError, StatesPurpose, load_demo_video, load_expert_states, save_demos, states_path_for
 from .divergence import TrainingDiverged
-from .paths import REPO_ROOT, cache_dir, safe_name
+from .paths import REPO_ROOT, cache_dir, cache_entry_lock, safe_name
 from .run_lock import hold_run_lock
 from .sweep_spec import RUN_FILE, run_engine
 
@@ -101,14 +101,22 @@ def cmd_demos_record(args: argparse.Namespace) -> int:
     return 0
 
 
-def default_demos(env_cfg: EnvConfig) -> Path:
-    """Demos of the shipped expert for this env and frame setup, recorded once and cached."""
+def default_demos_path(env_cfg: EnvConfig) -> Path:
+    """Where the cache keeps the shipped expert's demos for this env and frame setup."""
     key = json.dumps(config_mod.to_dict(replace(env_cfg, num_envs=1, fixed_horizon=False)), sort_keys=True)
     digest = hashlib.sha256(key.encode()).hexdigest()[:10]
-    path = cache_dir() / "demos" / f"{safe_name(env_cfg.id)}-{digest}-n{DEFAULT_DEMO_EPISODES}.npz"
+    return cache_dir() / "demos" / f"{safe_name(env_cfg.id)}-{digest}-n{DEFAULT_DEMO_EPISODES}.npz"
+
+
+def default_demos(env_cfg: EnvConfig) -> Path:
+    """Demos of the shipped expert for this env and frame setup, recorded once and cached."""
+    path = default_demos_path(env_cfg)
     if not path.is_file():
-        path.parent.mkdir(parents=True, exist_ok=True)
-        record_to_file(env_cfg, DEFAULT_DEMO_EPISODES, path, seed=2024)
+        with cache_entry_lock(path, _log):
+            if not path.is_file():  # another process may have recorded it while this one waited
+                # Overwrite: under the lock nobody else writes here, and a recording killed between
+                # its two files left a states file without its video.
+                record_to_file(env_cfg, DEFAULT_DEMO_EPISODES, path, seed=2024, overwrite=True)
     return path
 
 

@@ -9,13 +9,14 @@ from __future__ import annotations
 import json
 from collections.abc import Callable
 from dataclasses import dataclass, replace
+from pathlib import Path
 
 import gymnasium
 import numpy as np
 
 from .config import EnvConfig
 from .envs import PairedEnv, play_episodes
-from .paths import cache_dir
+from .paths import cache_dir, cache_entry_lock
 from .returns import normalized_return
 
 ActFn = Callable[[np.ndarray], np.ndarray]
@@ -45,22 +46,41 @@ def run_episodes(act: ActFn, env_cfg: EnvConfig, episodes: int, seed: int) -> Ev
     return EvalResult(tuple(e.total_return for e in played), tuple(e.length for e in played))
 
 
+RANDOM_RETURNS_FILE = "random_returns.json"  # in the cache: {random_return_key: mean return}
+
+
+def random_return_key(env_cfg: EnvConfig, episodes: int = 50, seed: int = 12345) -> str:
+    return f"{env_cfg.id}|gymnasium-{gymnasium.__version__}|{episodes}|{seed}"
+
+
 def random_return(env_cfg: EnvConfig, episodes: int = 50, seed: int = 12345) -> float:
     """Mean return of uniform random actions, measured once per env id and cached on disk."""
-    key = f"{env_cfg.id}|gymnasium-{gymnasium.__version__}|{episodes}|{seed}"
-    path = cache_dir() / "random_returns.json"
-    table = json.loads(path.read_text()) if path.is_file() else {}
+    key = random_return_key(env_cfg, episodes, seed)
+    path = cache_dir() / RANDOM_RETURNS_FILE
+    table = _read_table(path)
     if key not in table:
-        env = PairedEnv(env_cfg, seed=seed, render=False, for_evaluation=True)
-        low, high = env.action_low, env.action_high
-        env.close()
-        rng = np.random.default_rng(seed)
-        result = run_episodes(lambda _s: rng.uniform(low, high), env_cfg, episodes, seed)
-        table[key] = result.mean_return
-        tmp = path.with_suffix(".tmp")
-        tmp.write_text(json.dumps(table, indent=1, sort_keys=True))
-        tmp.replace(path)
+        with cache_entry_lock(path):
+            # Re-read under the lock: another process may have measured it, or added another env's
+            # entry, while this one waited; writing back the table read before would drop that entry.
+            table = _read_table(path)
+            if key not in table:
+                table[key] = _measure_random_return(env_cfg, episodes, seed)
+                tmp = path.with_suffix(".tmp")
+                tmp.write_text(json.dumps(table, indent=1, sort_keys=True))
+                tmp.replace(path)
     return float(table[key])
+
+
+def _read_table(path: Path) -> dict[str, float]:
+    return json.loads(path.read_text()) if path.is_file() else {}
+
+
+def _measure_random_return(env_cfg: EnvConfig, episodes: int, seed: int) -> float:
+    env = PairedEnv(env_cfg, seed=seed, render=False, for_evaluation=True)
+    low, high = env.action_low, env.action_high
+    env.close()
+    rng = np.random.default_rng(seed)
+    return run_episodes(lambda _s: rng.uniform(low, high), env_cfg, episodes, seed).mean_return
 
 
 def normalize(mean_return: float, env_cfg: EnvConfig, demonstrator_return: float) -> float:
