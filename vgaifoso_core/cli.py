@@ -18,7 +18,8 @@ from pathlib import Path
 from . import config as config_mod
 from .checkpoint import CheckpointError
 from .config import ConfigError, EnvConfig, TrainConfig
-from .demos import DemoError, StatesPurpose, load_demo_video, load_expert_states, save_demos, states_path_for
+from .demos import (DemoError, StatesPurpose, frames_sha256, load_demo_video, load_expert_states, save_demos,
+                    states_path_for)
 from .divergence import TrainingDiverged
 from .paths import REPO_ROOT, cache_dir, cache_entry_lock, safe_name
 from .run_lock import hold_run_lock
@@ -216,6 +217,10 @@ def _train(args: argparse.Namespace, out: Path, new_cfg: TrainConfig | None, eng
             raise ValueError(f"{out} already holds a run; choose another --out or --resume it (nothing was overwritten)")
         demos_path = Path(args.demos) if args.demos else default_demos(cfg.env)
     demo = load_demo_video(demos_path, expect=cfg.env)
+    trained_on = frames_sha256(demo.first(cfg.num_demos))
+    if resume and run.get("demos_frames_sha256", trained_on) != trained_on:  # runs before this check lack it
+        raise ValueError(f"--resume {out}: {demos_path} is not the recording this run started with (the frames "
+                         f"of its first {cfg.num_demos} demos differ); put that recording back there, or start a new run")
     expert_states = None
     needs_states = {"gaifo": StatesPurpose.GAIFO_PRIVILEGED, "vgaifo-so": StatesPurpose.OBSERVER_ANALYSIS,
                     "control-untrained-d": StatesPurpose.OBSERVER_ANALYSIS}.get(cfg.algo)
@@ -227,7 +232,8 @@ def _train(args: argparse.Namespace, out: Path, new_cfg: TrainConfig | None, eng
         _log(f"resumed {out} at iteration {trainer.iteration}, {trainer.engine.env_steps} env steps")
     else:
         out.mkdir(parents=True, exist_ok=True)
-        (out / RUN_FILE).write_text(json.dumps({"demos": str(demos_path.resolve()), "engine": engine_kind}) + "\n")
+        (out / RUN_FILE).write_text(json.dumps({"demos": str(demos_path.resolve()), "engine": engine_kind,
+                                                "demos_frames_sha256": trained_on}) + "\n")
     summary = trainer.run()  # closes the engine, also on errors
     curve = plot_learning_curve(out, f"{cfg.algo} on {cfg.env.id}")
     video = side_by_side_video(out, trainer.demo, trainer.acting.deterministic_action, cfg.env)

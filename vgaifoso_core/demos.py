@@ -78,6 +78,12 @@ def _sha256(array: np.ndarray) -> str:
     return hashlib.sha256(np.ascontiguousarray(array).data).hexdigest()
 
 
+def frames_sha256(video: DemoVideo) -> str:
+    """sha256 of the video's frames: a run keeps it of the demos it trains on, so that a resume on
+    another recording (a cache recorded again elsewhere, a file replaced) is refused, not trained on."""
+    return _sha256(video.frames)
+
+
 def _episode_sha256(video: DemoVideo) -> list[str]:
     """sha256 of each episode's frames: identifies a recording, and any prefix of it (`first(n)`)."""
     ends = video.episode_starts + np.asarray(video.episode_lengths, dtype=np.int64)

@@ -153,6 +153,21 @@ def run_folder(b: Bench) -> dict[str, str]:
     return {"run": str(b.copy_run())}
 
 
+def run_on_other_demos(b: Bench) -> dict[str, str]:
+    """The run's demos path now holds another valid recording (one pixel changed, saved by the real
+    writer): as after recording the cache again on another machine or renderer."""
+    from vgaifoso_core.demos import load_demo_video, save_demos
+
+    run = b.copy_run()
+    video = load_demo_video(b.demos)
+    frames = video.frames.copy()
+    frames[0, 0, 0, 0] ^= 0xFF
+    other = save_demos(b.tmp / "other.npz", dataclasses.replace(video, frames=frames, source=None))
+    info = json.loads((run / "run.json").read_text())
+    (run / "run.json").write_text(json.dumps({**info, "demos": str(other)}) + "\n")
+    return {"run": str(run)}
+
+
 def truncated_checkpoint(b: Bench) -> dict[str, str]:
     run = b.copy_run()
     data = (run / "checkpoint.pt").read_bytes()
@@ -269,6 +284,8 @@ CASES = [
          ("--replay needs the Ray runtime", "drop one of the two")),
     Case("resume-new-seed", run_folder, RESUME + ("--seed", "5"),
          ("--seed cannot change a run that exists", "start a new run with --out")),
+    Case("resume-other-demos", run_on_other_demos, RESUME,
+         ("is not the recording this run started with", "put that recording back there, or start a new run")),
     Case("resume-fewer-steps", run_folder, RESUME + ("--total-steps", "128"),
          ("that run has 256 env steps already", "pass a larger total or drop --total-steps")),
     Case("redis-unreachable", unreachable_redis, RAY_TRAIN + ("--replay", "{url}"),
