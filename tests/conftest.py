@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import os
+import signal
+import subprocess
+import sys
 from dataclasses import replace
 from pathlib import Path
 
@@ -66,3 +69,33 @@ def assert_same_tree(a, b, path: str = "tree") -> None:
         assert np.array_equal(a, b), path
     else:
         assert a == b, path
+
+
+_HOLDER = """
+import importlib, sys
+from pathlib import Path
+module, name = sys.argv[1].split(":")
+with getattr(importlib.import_module(module), name)(Path(sys.argv[2])):
+    print("held", flush=True)
+    sys.stdin.readline()
+"""
+
+
+class LockHolder:
+    """A real second process that holds a lock (`module:function`, a context manager taking a path)
+    until it is told to go or is SIGKILLed: the kernel, not our code, must then let go."""
+
+    def __init__(self, lock: str, path: Path):
+        self.proc = subprocess.Popen([sys.executable, "-c", _HOLDER, lock, str(path)], stdin=subprocess.PIPE,
+                                     stdout=subprocess.PIPE, text=True, cwd=Path(__file__).resolve().parents[1])
+        assert self.proc.stdout.readline().strip() == "held"
+        self.pid = self.proc.pid
+
+    def release(self) -> None:
+        self.proc.stdin.write("go\n")
+        self.proc.stdin.flush()
+        assert self.proc.wait(timeout=30) == 0
+
+    def kill(self) -> None:
+        self.proc.send_signal(signal.SIGKILL)
+        self.proc.wait(timeout=30)

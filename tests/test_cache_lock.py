@@ -10,9 +10,6 @@ from __future__ import annotations
 import json
 import os
 import shutil
-import signal
-import subprocess
-import sys
 import threading
 from pathlib import Path
 
@@ -24,32 +21,9 @@ from vgaifoso_core.demos import StatesPurpose, load_demo_video, load_expert_stat
 from vgaifoso_core.evaluation import RANDOM_RETURNS_FILE, random_return, random_return_key
 from vgaifoso_core.paths import cache_dir, cache_entry_lock
 
-HOLDER = """
-import sys
-from pathlib import Path
-from vgaifoso_core.paths import cache_entry_lock
-with cache_entry_lock(Path(sys.argv[1])):
-    print("held", flush=True)
-    sys.stdin.readline()
-"""
+from conftest import LockHolder
 
-
-class OtherProcess:
-    """A real process holding the cache lock of `entry` until it is told to go or killed."""
-
-    def __init__(self, entry: Path):
-        self.proc = subprocess.Popen([sys.executable, "-c", HOLDER, str(entry)], stdin=subprocess.PIPE,
-                                     stdout=subprocess.PIPE, text=True)
-        assert self.proc.stdout.readline().strip() == "held"
-
-    def release(self) -> None:
-        self.proc.stdin.write("go\n")
-        self.proc.stdin.flush()
-        assert self.proc.wait(timeout=30) == 0
-
-    def kill(self) -> None:
-        self.proc.send_signal(signal.SIGKILL)
-        self.proc.wait(timeout=30)
+CACHE_LOCK = "vgaifoso_core.paths:cache_entry_lock"
 
 
 class InThread:
@@ -88,7 +62,7 @@ def test_a_second_holder_waits_says_so_and_gets_the_lock_when_the_first_is_kille
         with cache_entry_lock(entry, lines.append):
             order.append("entered")
 
-    other = OtherProcess(entry)
+    other = LockHolder(CACHE_LOCK, entry)
     waiter = InThread(take)
     assert waiter.still_waiting_after(1.0) and order == []
     assert lines == [f"waiting for another process that is making {entry}"]
@@ -117,7 +91,7 @@ def test_default_demos_waits_for_the_process_recording_them_and_uses_its_file(ip
     env_cfg = EnvConfig(id="InvertedPendulum-v5")
     path = core_cli.default_demos_path(env_cfg)
     assert not path.exists()
-    other = OtherProcess(path)
+    other = LockHolder(CACHE_LOCK, path)
     waiter = InThread(lambda: core_cli.default_demos(env_cfg))
     assert waiter.still_waiting_after(1.0) and not path.exists()
     shutil.copyfile(states_path_for(ip_demos), states_path_for(path))  # what the other process recorded
@@ -147,7 +121,7 @@ def test_random_return_waits_and_keeps_what_the_other_process_measured(fresh_cac
     other's entries, instead of measuring again and writing back the table it read before waiting."""
     env_cfg = EnvConfig(id="Swimmer-v5")
     table_path = fresh_cache / RANDOM_RETURNS_FILE
-    other = OtherProcess(table_path)
+    other = LockHolder(CACHE_LOCK, table_path)
     waiter = InThread(lambda: random_return(env_cfg))
     assert waiter.still_waiting_after(1.0) and not table_path.exists()
     measured = {random_return_key(env_cfg): -1.25, random_return_key(EnvConfig(id="Hopper-v5")): 7.0}

@@ -4,17 +4,12 @@ taking it writes nothing into the folder."""
 from __future__ import annotations
 
 import os
-import signal
-import subprocess
-import sys
-from pathlib import Path
 
 import pytest
 
 from vgaifoso_core.run_lock import RunBusyError, busy_pid, hold_run_lock
 
-HOLD = "import sys, time; from vgaifoso_core.run_lock import hold_run_lock\n" \
-       "with hold_run_lock(sys.argv[1]):\n    print('held', flush=True); time.sleep(600)\n"
+from conftest import LockHolder
 
 
 def test_a_held_folder_refuses_a_second_holder_and_is_free_after(tmp_path):
@@ -36,17 +31,14 @@ def test_a_held_folder_refuses_a_second_holder_and_is_free_after(tmp_path):
 
 def test_a_sigkilled_holder_leaves_the_folder_free_at_once(tmp_path):
     run = tmp_path / "run"
-    holder = subprocess.Popen([sys.executable, "-c", HOLD, str(run)], stdout=subprocess.PIPE, text=True,
-                              cwd=Path(__file__).resolve().parents[1])
+    holder = LockHolder("vgaifoso_core.run_lock:hold_run_lock", run)
     try:
-        assert holder.stdout.readline().strip() == "held"
         assert busy_pid(run) == holder.pid
         with pytest.raises(RunBusyError, match=f"pid {holder.pid}"):
             with hold_run_lock(run):
                 pass
     finally:
-        holder.send_signal(signal.SIGKILL)
-        holder.wait()
+        holder.kill()
     assert busy_pid(run) is None  # nothing to clear
     with hold_run_lock(run):
         assert busy_pid(run) == os.getpid()
