@@ -89,7 +89,10 @@ class LockHolder:
         self.proc = subprocess.Popen([sys.executable, "-c", _HOLDER, lock, str(path)], stdin=subprocess.PIPE,
                                      stdout=subprocess.PIPE, text=True, cwd=Path(__file__).resolve().parents[1])
         assert self.proc.stdout.readline().strip() == "held"
-        self.pid = self.proc.pid
+
+    @property
+    def pid(self) -> int:
+        return self.proc.pid
 
     def release(self) -> None:
         self.proc.stdin.write("go\n")
