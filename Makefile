@@ -13,6 +13,10 @@ TORCH_PIN := torch==2.13.0
 APT_PACKAGES := libegl1 libgl1 libegl-mesa0 libgl1-mesa-dri libglx-mesa0 redis-server prometheus
 STAMP := $(VENV)/.installed-$(shell cat pyproject.toml | sha1sum | cut -c1-12)
 PYTEST_ARGS ?=
+# Test processes: the suite is mostly waiting on subprocesses (Ray heads, Redis, Prometheus, trainings),
+# so two share 2 cores well. Whole files go to one worker (`--dist loadfile`): a module's private Ray head
+# or Prometheus is started once, not once per worker. PYTEST_WORKERS=0 runs it in this one process.
+PYTEST_WORKERS ?= 2
 
 .PHONY: run test setup system-packages clean bench
 
@@ -23,7 +27,7 @@ run: setup
 	  --workers 2 --envs-per-worker 2 --out runs/main-$$(date +%Y%m%d-%H%M%S)
 
 test: setup
-	$(BIN)/python -m pytest $(PYTEST_ARGS)
+	$(BIN)/python -m pytest -n $(PYTEST_WORKERS) --dist loadfile $(PYTEST_ARGS)
 
 bench: setup
 	$(BIN)/python benchmarks/render_bench.py
