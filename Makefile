@@ -13,9 +13,10 @@ TORCH_PIN := torch==2.13.0
 APT_PACKAGES := libegl1 libgl1 libegl-mesa0 libgl1-mesa-dri libglx-mesa0 redis-server prometheus
 STAMP := $(VENV)/.installed-$(shell cat pyproject.toml | sha1sum | cut -c1-12)
 PYTEST_ARGS ?=
-# Test processes: the suite is mostly waiting on subprocesses (Ray heads, Redis, Prometheus, trainings),
-# so two share 2 cores well. Whole files go to one worker (`--dist loadfile`): a module's private Ray head
-# or Prometheus is started once, not once per worker. PYTEST_WORKERS=0 runs it in this one process.
+# Test processes: the suite waits much of the time on subprocesses (Ray heads, Redis, Prometheus,
+# trainings), so two keep 2 cores busier (measured on a 2-core machine: 16 min 45 s in one process,
+# 13 min 31 s in two). Whole files go to one worker (`--dist loadfile`): a module's private Ray head or
+# Prometheus is started once, not once per worker. PYTEST_WORKERS=0 runs it in this one process.
 PYTEST_WORKERS ?= 2
 
 .PHONY: run test setup system-packages clean bench
