@@ -14,9 +14,10 @@ APT_PACKAGES := libegl1 libgl1 libegl-mesa0 libgl1-mesa-dri libglx-mesa0 redis-s
 STAMP := $(VENV)/.installed-$(shell cat pyproject.toml | sha1sum | cut -c1-12)
 PYTEST_ARGS ?=
 # Test processes: the suite waits much of the time on subprocesses (Ray heads, Redis, Prometheus,
-# trainings), so two keep 2 cores busier (measured on a 2-core machine: 16 min 45 s in one process,
-# 13 min 31 s in two). Whole files go to one worker (`--dist loadfile`): a module's private Ray head or
-# Prometheus is started once, not once per worker. PYTEST_WORKERS=0 runs it in this one process.
+# trainings), so two keep 2 cores busier: on an idle 2-core machine, two pairs run one after the other
+# took 1005 and 807 s in one process, 811 and 680 s in two (0.81 and 0.84 of the time). Whole files go
+# to one worker (`--dist loadfile`): a module's private Ray head or Prometheus is started once, not once
+# per worker. PYTEST_WORKERS=0 runs it in this one process.
 PYTEST_WORKERS ?= 2
 
 .PHONY: run test setup system-packages clean bench
