@@ -4,6 +4,10 @@ Both loops step the env with uniform random actions (resetting at episode ends) 
 frame per step at the same size, so the rates are what a rollout worker would see. Ours runs first
 and is closed before Gymnasium's env exists: neither GL context can disturb the other.
 
+Besides PairedEnv's own rate (the default FastRenderer, plane tiles culled), it measures the same
+loop with `cull_planes=False` (MuJoCo's whole plane lists: the renderer before culling). Every
+figure is also a ratio to the Gymnasium rate measured in the same run.
+
     python benchmarks/render_bench.py                 # Hopper-v5, 64x64
     python benchmarks/render_bench.py --env Walker2d-v5 --frames 500 --json
 """
@@ -20,6 +24,7 @@ import numpy as np
 
 from vgaifoso_core.config import EnvConfig
 from vgaifoso_core.envs import PairedEnv
+from vgaifoso_core.rendering import FastRenderer, camera_preset, merge_camera
 
 TARGET_SPEEDUP = 10.0
 """What the fast scene should buy over Gymnasium's default on CPU (DESIGN.md section 3)."""
@@ -36,6 +41,29 @@ def ours_fps(env_id: str, frames: int, size: int, seed: int) -> float:
             if step.done:
                 env.reset()
         return frames / (time.perf_counter() - start)
+
+
+def _renderer(env: PairedEnv, size: int, cull_planes: bool) -> FastRenderer:
+    """The renderer PairedEnv would make for `env`, with culling on or off."""
+    camera = merge_camera(camera_preset(env.env_id, env.model), env.env_cfg.camera)
+    return FastRenderer(env.model, size, size, camera, cull_planes=cull_planes)
+
+
+def plain_fps(env_id: str, frames: int, size: int, seed: int) -> float:
+    """The PairedEnv loop with `cull_planes=False`: every plane drawn whole, as before culling."""
+    with PairedEnv(EnvConfig(id=env_id, frame_height=size, frame_width=size), seed=seed, render=False) as env:
+        with _renderer(env, size, cull_planes=False) as renderer:
+            env.reset()
+            env.step(env.sample_action())
+            renderer.render(env.data)  # warm-up
+            start = time.perf_counter()
+            for _ in range(frames):
+                step = env.step(env.sample_action())
+                renderer.render(env.data)
+                if step.done:
+                    env.reset()
+                    renderer.render(env.data)  # PairedEnv renders the reset state too
+            return frames / (time.perf_counter() - start)
 
 
 def gymnasium_fps(env_id: str, frames: int, size: int, seed: int) -> float:
@@ -69,6 +97,7 @@ def main(argv: list[str] | None = None) -> dict[str, float | str | int]:
     args = parser.parse_args(argv)
 
     fast = ours_fps(args.env, args.frames, args.size, args.seed)
+    plain = plain_fps(args.env, args.frames, args.size, args.seed)
     slow = gymnasium_fps(args.env, args.gym_frames, args.size, args.seed)
     result: dict[str, float | str | int] = {
         "env": args.env,
@@ -78,12 +107,16 @@ def main(argv: list[str] | None = None) -> dict[str, float | str | int]:
         "speedup": round(fast / slow, 2),
         "fast_frames": args.frames,
         "gymnasium_frames": args.gym_frames,
+        "plain_renderer_frames_per_s": round(plain, 1),
+        "plain_speedup": round(plain / slow, 2),
+        "culling_gain": round(fast / plain, 2),
     }
     if args.json:
         print(json.dumps(result))
     else:
         print(f"{args.env} at {args.size}x{args.size}, step + render:")
-        print(f"  FastRenderer: {fast:8.1f} frames/s ({args.frames} frames)")
+        print(f"  FastRenderer: {fast:8.1f} frames/s ({args.frames} frames)  {fast / slow:6.1f}x")
+        print(f"  no culling:   {plain:8.1f} frames/s ({args.frames} frames)  {plain / slow:6.1f}x")
         print(f"  Gymnasium:    {slow:8.1f} frames/s ({args.gym_frames} frames)")
         verdict = "meets" if fast / slow >= TARGET_SPEEDUP else "BELOW"
         print(f"  speedup:      {fast / slow:8.1f}x ({verdict} the {TARGET_SPEEDUP:.0f}x target)")

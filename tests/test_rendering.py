@@ -342,3 +342,101 @@ def test_gl_objects_freed_from_outside_raise_instead_of_a_stale_frame() -> None:
     ours.close()
     foreign_gl.free()
     env.close()
+
+
+# ----------------------------------------------------------------------------------------------
+# Plane culling: the same bytes as drawing every plane whole
+
+
+class _PlainRenderer:
+    """The renderer as it was before plane culling, from MuJoCo's parts alone: the reference frames.
+
+    Same scene settings as FastRenderer (no shadow, reflection or multisampling), MuJoCo's own plane
+    lists untouched; cached demonstrations and results hold frames made this way.
+    """
+
+    def __init__(self, model: mujoco.MjModel, camera: CameraConfig, size: int = 64) -> None:
+        from mujoco import gl_context
+
+        model.vis.quality.offsamples = 0
+        model.vis.global_.offwidth = max(model.vis.global_.offwidth, size)
+        model.vis.global_.offheight = max(model.vis.global_.offheight, size)
+        self.model, self.size = model, size
+        self.cam = mjv_camera(camera, model)
+        self.scene = mujoco.MjvScene(model, maxgeom=max(1000, 2 * model.ngeom))
+        self.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
+        self.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
+        self.option = mujoco.MjvOption()
+        self.rect = mujoco.MjrRect(0, 0, size, size)
+        self.gl = gl_context.GLContext(size, size)
+        with self.gl.as_current():
+            self.con = mujoco.MjrContext(model, mujoco.mjtFontScale.mjFONTSCALE_150)
+            mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN, self.con)
+
+    def render(self, data: mujoco.MjData) -> np.ndarray:
+        mujoco.mjv_updateScene(self.model, data, self.option, None, self.cam, mujoco.mjtCatBit.mjCAT_ALL, self.scene)
+        pixels = np.zeros((self.size, self.size, 3), dtype=np.uint8)
+        with self.gl.as_current():
+            mujoco.mjr_render(self.rect, self.scene, self.con)
+            mujoco.mjr_readPixels(pixels, None, self.rect, self.con)
+        return np.ascontiguousarray(pixels[::-1])
+
+    def close(self) -> None:
+        with self.gl.as_current():
+            self.con.free()
+        self.gl.free()
+
+
+RANDOM_STEPS = 300
+
+
+@pytest.mark.parametrize("env_id", ["Hopper-v5", "Swimmer-v5"])
+def test_culled_planes_give_byte_identical_frames(env_id: str) -> None:
+    """Random actions for a few hundred steps (resets included): every frame equals the plain path's.
+
+    Hopper's and Swimmer's floors are the dense plane grids that culling tiles; a tile wrongly
+    dropped, or a vertex that differs in its last bit, changes some pixel of some frame.
+    """
+    env = gym.make(env_id)
+    env.reset(seed=0)
+    env.action_space.seed(0)
+    model, data = env.unwrapped.model, env.unwrapped.data
+    camera = camera_preset(env_id, model)
+    plain = _PlainRenderer(model, camera)
+    ours = FastRenderer(model, 64, 64, camera)
+    uncul = FastRenderer(model, 64, 64, camera, cull_planes=False)
+    assert ours._planes, "the floor should have been tiled"
+    differing = []
+    shown = []
+    for t in range(RANDOM_STEPS):
+        _, _, terminated, truncated, _ = env.step(env.action_space.sample())
+        reference = plain.render(data)
+        frame = ours.render(data)
+        if not np.array_equal(frame, reference):
+            differing.append(t)
+        if t % 50 == 0:
+            assert np.array_equal(uncul.render(data), reference)
+        shown.append(min(len(tiles.shown) for tiles in ours._planes.values()))  # type: ignore[arg-type]
+        if terminated or truncated:
+            env.reset()
+    assert not differing, f"{len(differing)} of {RANDOM_STEPS} frames differ, first at step {differing[0]}"
+    assert _is_real_frame(frame)
+    # The test is only worth something if culling really dropped tiles.
+    assert max(shown) < min(tiles.count for tiles in ours._planes.values())
+    for renderer in (plain, ours, uncul):
+        renderer.close()
+    env.close()
+
+
+def test_plane_culling_is_off_where_it_would_be_unsafe() -> None:
+    """With shadows on, the light's pass sees other tiles than the camera: every tile is drawn."""
+    env, model, data = _model_and_data("Hopper-v5")
+    ours = FastRenderer(model, 64, 64, camera_preset("Hopper-v5", model))
+    ours.render(data)
+    (tiles,) = ours._planes.values()
+    assert tiles.shown is not None and len(tiles.shown) < tiles.count
+    ours._scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 1
+    ours.render(data)
+    assert tiles.shown is not None and len(tiles.shown) == tiles.count
+    ours.close()
+    env.close()

@@ -16,6 +16,14 @@ deleting our framebuffer (garbage frames; reproduced in tests/test_rendering.py)
 - `close()` frees its GL objects inside its own context; call it (or use `with`) rather than
   leave it to the garbage collector.
 
+What is left after those settings is geometry: MuJoCo draws a finite plane as a display list of
+its whole grid (Hopper's floor: 162x162 quads, Swimmer's: 200x200), and llvmpipe shades and clips
+every vertex of it each frame although a 64x64 view sees a fraction. `FastRenderer` therefore
+rebuilds each such list as tiles of the same quads (same vertices, same order inside a tile) and,
+before each frame, points MuJoCo's list at the tiles that can meet the camera's view pyramid
+(widened by a margin). A tile that cannot be seen adds no fragment, so the frame is byte-identical
+to drawing the whole grid (tests/test_rendering.py checks it against the plain path).
+
 The camera is a `CameraConfig` resolved by `camera_preset` (one preset per paper env, that keeps
 the robot in view and large at 64x64) and merged with the user's fields by `merge_camera`.
 """
@@ -24,6 +32,7 @@ from __future__ import annotations
 
 import dataclasses
 import inspect
+import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -254,11 +263,173 @@ def _gl_error() -> int:
     return int(GL.glGetError())
 
 
+_MAX_PLANE_GRID = 200
+"""MuJoCo's mjMAXPLANEGRID: the most grid divisions it draws along one side of a plane."""
+
+_TILE_CELLS = 12
+"""Grid cells per tile side: fewer, larger tiles cost fewer draws but cull less."""
+
+_VIEW_MARGIN = 0.25
+"""How far (a fraction of the view's width and height, each side) a tile may lie outside the view
+and still be drawn: culling only has to be conservative, never tight."""
+
+
+def _plane_grid_lines(half_size: float, spacing: float) -> np.ndarray:
+    """Grid line positions along one side of a finite plane, as MuJoCo lays out its plane list.
+
+    An even number of cells of twice the (capped) spacing, centred, with a thin padding cell at
+    each end. The arithmetic is kept in the order MuJoCo's renderer does it, in float64, so that
+    the vertices (rounded to float32 by GL) are the same bits as in MuJoCo's own list.
+    """
+    step = max(spacing, half_size / (_MAX_PLANE_GRID - 2))
+    n = int(math.floor(half_size / max(1e-15, step)))
+    n -= n % 2
+    pad = half_size - n * step
+    n += 2
+    lines = np.empty(n + 1, dtype=np.float64)
+    lines[0] = -half_size
+    inner = np.arange(0, n - 1, dtype=np.float64)  # cell x >= 1 starts at -size + pad + (x-1) * 2 step
+    lines[1:n] = -half_size + pad + inner * step * 2
+    last_left = lines[n - 1]
+    lines[n] = max(last_left, last_left + pad)
+    return lines
+
+
+class _PlaneTiles:
+    """One finite plane's grid as display lists of tiles, and the culling of them to a view."""
+
+    def __init__(self, plane_list: int, size: np.ndarray) -> None:
+        from OpenGL import GL
+
+        self.plane_list = plane_list
+        sx, sy, spacing = (float(v) for v in size)
+        gx, gy = _plane_grid_lines(sx, spacing), _plane_grid_lines(sy, spacing)
+        u = (gx + sx) / (2.0 * sx)
+        v = 1.0 - (gy + sy) / (2.0 * sy)
+        nx, ny = len(gx) - 1, len(gy) - 1
+        xcuts = list(range(0, nx, _TILE_CELLS)) + [nx]
+        ycuts = list(range(0, ny, _TILE_CELLS)) + [ny]
+        count = (len(xcuts) - 1) * (len(ycuts) - 1)
+        self.base = int(GL.glGenLists(count))
+        if not self.base:
+            raise RuntimeError("glGenLists failed: no display list names left for the plane tiles")
+        self.count = count
+        self.ids = self.base + np.arange(count, dtype=np.uint32)
+        corners = []
+        tile = 0
+        # Tiles in MuJoCo's cell order (x outer, y inner), each cell's corners in its order.
+        for x0, x1 in zip(xcuts[:-1], xcuts[1:]):
+            for y0, y1 in zip(ycuts[:-1], ycuts[1:]):
+                xi, yi = np.meshgrid(np.arange(x0, x1), np.arange(y0, y1), indexing="ij")
+                xi, yi = xi.ravel(), yi.ravel()
+                cx = np.stack([xi, xi + 1, xi + 1, xi], axis=1)
+                cy = np.stack([yi, yi, yi + 1, yi + 1], axis=1)
+                vertices = np.stack([gx[cx], gy[cy], np.zeros(cx.shape)], axis=-1).reshape(-1, 3)
+                texcoords = np.stack([u[cx], v[cy]], axis=-1).reshape(-1, 2)
+                self._compile_tile(self.base + tile, vertices, texcoords)
+                corners.append([[gx[x0], gy[y0], 0.0], [gx[x1], gy[y0], 0.0], [gx[x1], gy[y1], 0.0], [gx[x0], gy[y1], 0.0]])
+                tile += 1
+        self.corners = np.asarray(corners, dtype=np.float64).reshape(-1, 3)  # [4 * count, 3], plane frame
+        # What MuJoCo's list leaves current after it (its last vertex's texture coordinate).
+        self.last_texcoord = (float(u[nx - 1]), float(v[ny]))
+        self.shown: np.ndarray | None = None
+
+    @staticmethod
+    def _compile_tile(name: int, vertices: np.ndarray, texcoords: np.ndarray) -> None:
+        from OpenGL import GL
+
+        GL.glNewList(name, GL.GL_COMPILE)
+        GL.glNormal3d(0.0, 0.0, 1.0)
+        GL.glEnableClientState(GL.GL_VERTEX_ARRAY)
+        GL.glEnableClientState(GL.GL_TEXTURE_COORD_ARRAY)
+        GL.glVertexPointer(3, GL.GL_DOUBLE, 0, np.ascontiguousarray(vertices))
+        GL.glTexCoordPointer(2, GL.GL_DOUBLE, 0, np.ascontiguousarray(texcoords))
+        GL.glDrawArrays(GL.GL_QUADS, 0, len(vertices))
+        GL.glDisableClientState(GL.GL_TEXTURE_COORD_ARRAY)
+        GL.glDisableClientState(GL.GL_VERTEX_ARRAY)
+        GL.glEndList()
+
+    def visible(self, geom: Any, view: tuple[np.ndarray, np.ndarray, np.ndarray] | None) -> np.ndarray:
+        """Names of the tiles that may meet the view; all of them when `view` is None.
+
+        view: (eye position, world-to-eye rotation [3, 3] as columns right/up/forward, the four
+        side planes of the widened view pyramid in eye coordinates [3, 4]). A tile is dropped only
+        when all its corners lie outside one side plane; the planes pass through the eye, so this
+        is exact for points behind the camera too.
+        """
+        if view is None:
+            return self.ids
+        eye, to_eye, sides = view
+        rotation = np.asarray(geom.mat, dtype=np.float64).reshape(3, 3)
+        offset = np.asarray(geom.pos, dtype=np.float64) - eye
+        to_sides = to_eye @ sides
+        values = self.corners @ (rotation.T @ to_sides) + offset @ to_sides
+        outside = (values < 0.0).reshape(self.count, 4, 4).all(axis=1).any(axis=1)
+        return self.ids[~outside]
+
+    def show(self, tiles: np.ndarray) -> None:
+        """Point MuJoCo's plane list at `tiles` (our context is current); a no-op when unchanged."""
+        from OpenGL import GL
+
+        if self.shown is not None and np.array_equal(self.shown, tiles):
+            return
+        GL.glNewList(self.plane_list, GL.GL_COMPILE)
+        if len(tiles):
+            GL.glCallLists(len(tiles), GL.GL_UNSIGNED_INT, tiles)
+        GL.glNormal3d(0.0, 0.0, 1.0)
+        GL.glTexCoord2d(*self.last_texcoord)
+        GL.glEndList()
+        self.shown = tiles
+
+    def free(self) -> None:
+        from OpenGL import GL
+
+        GL.glDeleteLists(self.base, self.count)
+
+
+def _view_pyramid(scene: mujoco.MjvScene, rect: mujoco.MjrRect) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """The widened view of `scene` for `_PlaneTiles.visible`, or None where culling is unsafe.
+
+    Unsafe: passes that look from elsewhere (shadow maps from the lights, the mirrored reflection
+    view), an orthographic camera or a scene transform (not modelled here).
+    """
+    if (
+        scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW]
+        or scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION]
+        or scene.enabletransform
+    ):
+        return None
+    left_eye, right_eye = scene.camera[0], scene.camera[1]
+    if left_eye.orthographic:
+        return None
+    eye = 0.5 * (np.asarray(left_eye.pos, dtype=np.float64) + np.asarray(right_eye.pos, dtype=np.float64))
+    forward = np.asarray(left_eye.forward, dtype=np.float64)
+    up = np.asarray(left_eye.up, dtype=np.float64)
+    forward = forward / np.linalg.norm(forward)
+    up = up - forward * (up @ forward)
+    up = up / np.linalg.norm(up)
+    right = np.cross(forward, up)
+    near = float(left_eye.frustum_near)
+    bottom, top = float(left_eye.frustum_bottom), float(left_eye.frustum_top)
+    half_width = float(left_eye.frustum_width) or 0.5 * rect.width / rect.height * (top - bottom)
+    left = float(left_eye.frustum_center) - half_width
+    right_edge = float(left_eye.frustum_center) + half_width
+    widen_x, widen_y = _VIEW_MARGIN * (right_edge - left), _VIEW_MARGIN * (top - bottom)
+    left, right_edge, bottom, top = left - widen_x, right_edge + widen_x, bottom - widen_y, top + widen_y
+    # Rows x, y, depth; columns: the left, right, bottom and top planes (inside >= 0).
+    sides = np.array(
+        [[near, -near, 0.0, 0.0], [0.0, 0.0, near, -near], [-left, right_edge, -bottom, top]], dtype=np.float64
+    )
+    return eye, np.stack([right, up, forward], axis=1), sides
+
+
 class FastRenderer:
     """Renders [H, W, 3] uint8 frames of one model from one camera, with the fast scene.
 
     Sets `model.vis.quality.offsamples = 0` (no multisampling; read when the GL objects are made)
     and grows the model's offscreen buffer to the frame size: both change the caller's model.
+    cull_planes: draw only the tiles of finite planes that may be in view (same frames, less work);
+    False draws MuJoCo's own lists untouched.
     """
 
     def __init__(
@@ -268,9 +439,11 @@ class FastRenderer:
         width: int = 64,
         camera: CameraConfig | None = None,
         max_geom: int = 1000,
+        cull_planes: bool = True,
     ) -> None:
         self._gl: Any = None
         self._con: mujoco.MjrContext | None = None
+        self._planes: dict[int, _PlaneTiles] = {}
         if height < 1 or width < 1:
             raise ValueError(f"frame size must be positive, got {height}x{width}")
         self.model = model
@@ -297,6 +470,35 @@ class FastRenderer:
         with self._gl.as_current():
             self._con = mujoco.MjrContext(model, mujoco.mjtFontScale.mjFONTSCALE_150)
             mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN, self._con)
+            if cull_planes:
+                self._planes = self._tile_planes()
+
+    def _tile_planes(self) -> dict[int, _PlaneTiles]:
+        """Tiles for each finite plane, keyed by its plane number (the scene geom's `dataid`).
+
+        Infinite planes (a zero size) keep MuJoCo's list: their grid follows the far clip distance.
+        """
+        assert self._con is not None
+        planes: dict[int, _PlaneTiles] = {}
+        number = -1
+        for geom in range(self.model.ngeom):
+            if self.model.geom_type[geom] != mujoco.mjtGeom.mjGEOM_PLANE:
+                continue
+            number += 1
+            size = np.asarray(self.model.geom_size[geom], dtype=np.float64)
+            if size[0] > 0 and size[1] > 0 and number + 1 < self._con.rangePlane:
+                planes[number] = _PlaneTiles(self._con.basePlane + number + 1, size)
+        return planes
+
+    def _cull_planes(self) -> None:
+        """Point each tiled plane's list at its tiles that may be in this frame's view."""
+        view = _view_pyramid(self._scene, self._rect)
+        plane = int(mujoco.mjtGeom.mjGEOM_PLANE)
+        for index in range(self._scene.ngeom):
+            geom = self._scene.geoms[index]
+            if geom.type == plane and geom.dataid in self._planes:
+                tiles = self._planes[geom.dataid]
+                tiles.show(tiles.visible(geom, view))
 
     @property
     def frame_shape(self) -> tuple[int, int, int]:
@@ -316,6 +518,8 @@ class FastRenderer:
         # A zeroed buffer each call: a failed read must not return the previous frame.
         pixels = np.zeros((self.height, self.width, 3), dtype=np.uint8)
         with self._gl.as_current():
+            if self._planes:
+                self._cull_planes()
             mujoco.mjr_render(self._rect, self._scene, self._con)
             mujoco.mjr_readPixels(pixels, None, self._rect, self._con)
             error = _gl_error()
@@ -331,6 +535,9 @@ class FastRenderer:
         """Free the GL objects in our own context, then the context; safe to call twice."""
         if self._con is not None:
             with self._gl.as_current():
+                for tiles in self._planes.values():
+                    tiles.free()
+                self._planes = {}
                 self._con.free()
             self._con = None
         if self._gl is not None:
