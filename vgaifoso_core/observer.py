@@ -16,7 +16,7 @@ import torch.nn.functional as F
 from .config import ObserverConfig
 from .divergence import check_finite, gradient_norm
 from .losses import observer_loss
-from .networks import CNNRegressor, forward_in_chunks, frames_to_tensor
+from .networks import INFERENCE_CHUNK, CNNRegressor, forward_in_chunks, frames_to_tensor
 from .normalization import RunningMeanStd
 
 
@@ -66,7 +66,7 @@ class StateObserver:
         return loss.item()
 
     @torch.no_grad()
-    def predict(self, frames: np.ndarray, chunk: int = 1024) -> np.ndarray:
+    def predict(self, frames: np.ndarray, chunk: int = INFERENCE_CHUNK) -> np.ndarray:
         """Predicted states (in the env's units) for frames uint8 [B, H, W, C]; the network is not changed."""
         self.net.eval()
         z = forward_in_chunks(lambda f: self.net(frames_to_tensor(f, self.device)), frames, chunk,

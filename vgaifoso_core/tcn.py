@@ -13,7 +13,7 @@ import torch
 
 from .config import TCNConfig
 from .losses import tcn_reward, triplet_loss
-from .networks import CNNRegressor, forward_in_chunks, frames_to_tensor
+from .networks import INFERENCE_CHUNK, CNNRegressor, forward_in_chunks, frames_to_tensor
 
 
 def sample_triplets(
@@ -63,7 +63,7 @@ class TCNEmbedder:
         return loss.item()
 
     @torch.no_grad()
-    def embed(self, frames: np.ndarray, chunk: int = 1024) -> np.ndarray:
+    def embed(self, frames: np.ndarray, chunk: int = INFERENCE_CHUNK) -> np.ndarray:
         self.net.eval()
         return forward_in_chunks(
             lambda f: torch.nn.functional.normalize(self.net(frames_to_tensor(f, self.device)), dim=1), frames, chunk,
