@@ -32,6 +32,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from vgaifoso_core import config as config_mod
+from vgaifoso_core.config import CPUS_ENV
 from vgaifoso_core.run_lock import busy_message
 from vgaifoso_core.sweep_spec import (LOG_FILE, SUMMARY_FILE, SWEEP_CONFIG_FILE, PlannedRun, RunStatus, SpecError,
                                       SweepSpec, load_spec, move_aside_partial, plan_runs)
@@ -68,8 +69,9 @@ def _die_with_parent() -> None:  # pragma: no cover - runs in the child between 
         pass
 
 
-def execute(argv: Sequence[str], log_path: str | Path) -> dict:
-    """Run one train command to its end with stdout and stderr appended to `log_path`; {rc, wall_s}."""
+def execute(argv: Sequence[str], log_path: str | Path, cpus: float | None = None) -> dict:
+    """Run one train command to its end with stdout and stderr appended to `log_path`; {rc, wall_s}.
+    `cpus`: the run's share of the machine, which its learners' threads then keep to (`CPUS_ENV`)."""
     log_path = Path(log_path)
     log_path.parent.mkdir(parents=True, exist_ok=True)
     start = time.time()
@@ -77,7 +79,8 @@ def execute(argv: Sequence[str], log_path: str | Path) -> dict:
         log.write(f"\n=== {time.strftime('%Y-%m-%d %H:%M:%S')} on {socket.gethostname()}: {' '.join(argv)}\n")
         log.flush()
         try:
-            rc = subprocess.run(list(argv), stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+            env = None if cpus is None else {**os.environ, CPUS_ENV: str(max(1, int(cpus)))}
+            rc = subprocess.run(list(argv), stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=env,
                                 preexec_fn=_die_with_parent if sys.platform.startswith("linux") else None).returncode
         except OSError as exc:
             log.write(f"could not start: {exc}\n")
@@ -223,8 +226,8 @@ def _ray_task():
     import ray
 
     @ray.remote(num_cpus=1)
-    def train_task(argv: list[str], log_path: str) -> dict:
-        return execute(argv, log_path)
+    def train_task(argv: list[str], log_path: str, cpus: float) -> dict:
+        return execute(argv, log_path, cpus)
 
     return train_task
 
@@ -276,7 +279,7 @@ def run_on_ray(jobs: Sequence[Job], on_start: Callable[[Job], None], on_finish: 
         while queue and len(pending) < cap:
             job = queue.pop(0)
             on_start(job)
-            pending[task.remote(job.argv, str(job.log))] = job
+            pending[task.remote(job.argv, str(job.log), spec.cpus_per_run)] = job
         # A timeout, so that Ctrl-C (checked between calls) stops the sweep while runs go on.
         done, _ = ray.wait(list(pending), num_returns=1, timeout=1.0)
         for ref in done:

@@ -25,6 +25,14 @@ STATE_DISCRIMINATOR_ALGORITHMS = ("gaifo", "vgaifo-so", "control-untrained-d")
 """Algorithms whose discriminator reads state transitions (true or observed): the absorbing state's home."""
 
 
+CPUS_ENV = "VGAIFOSO_CPUS"
+"""The CPUs a run may use where it shares the machine (a sweep sets it for each run it starts); it
+bounds the learners' threads under `learner_threads = 0`."""
+
+SCHEDULES = ("strict", "overlap")
+"""How the Ray engine interleaves collection and learning (`TrainConfig.schedule`)."""
+
+
 class ConfigError(ValueError):
     """A configuration that cannot be used; the message names the key and the fix."""
 
@@ -273,6 +281,15 @@ class TrainConfig:
     device: str = "auto"
     # Torch threads per process: 1, since parallelism across processes beats it on small CPUs.
     torch_threads: int = 1
+    # Torch threads of the state observer's CNN (training and inference; the MLPs keep torch_threads);
+    # 0: as many as the CPUs the rollout leaves idle meanwhile: every core of the run when collection and
+    # learning alternate (`schedule = "strict"`, and `--serial`), 1 when they overlap.
+    learner_threads: int = 0
+    # How collection and learning take turns on Ray: "strict" alternates them as the paper's Algorithm 1
+    # does (collect with the newest policy, then learn); "overlap" lets the workers collect iteration
+    # k+1 with the policy they have while the learners train on iteration k (PPO then learns from
+    # actions one policy version old, with the log-probs they were taken with). `--serial` is strict.
+    schedule: str = "strict"
     # Algorithm of `vgaifoso expert train`: "ppo" (section ppo) or "sac" (section sac).
     expert_algo: str = "ppo"
     env: EnvConfig = field(default_factory=EnvConfig)
@@ -318,6 +335,8 @@ def validate(cfg: TrainConfig) -> None:
         (cfg.max_consecutive_skipped_updates > 0, "max_consecutive_skipped_updates", "must be positive"),
         (cfg.device in ("auto", "cpu", "cuda"), "device", "must be auto, cpu or cuda"),
         (cfg.torch_threads > 0, "torch_threads", "must be positive"),
+        (cfg.learner_threads >= 0, "learner_threads", "must be >= 0 (0: one per idle core)"),
+        (cfg.schedule in SCHEDULES, "schedule", f"must be one of {', '.join(SCHEDULES)}"),
         (cfg.expert_algo in ("ppo", "sac"), "expert_algo", "must be ppo or sac"),
         (cfg.env.frame_height >= 16 and cfg.env.frame_width >= 16, "env.frame_height/frame_width",
          "must be at least 16 pixels"),

@@ -25,7 +25,7 @@ from .frames import stack_indices, stacks_to_channels
 from .joint import joint_steps
 from .observer import StateObserver, mean_l2_error
 from .replay import PairedReplay
-from .seeding import RoleSeeds
+from .seeding import RoleSeeds, learner_threads, torch_threads
 from .tcn import TCNEmbedder
 
 OBSERVER_ALGOS = ("vgaifo-so", "control-untrained-d")
@@ -166,6 +166,8 @@ class ObserverRole:
         self.replay = replay
         self.observer = StateObserver(3 * self.stack, cfg.env.frame_height, cfg.env.frame_width, state_dim, cfg.observer, device)
         self.analysis_states = analysis_states
+        # The CNN's threads: every core the rollout leaves idle while the observer works (`learner_threads`).
+        self.threads = learner_threads(cfg.learner_threads, overlapped=cfg.schedule == "overlap")
         if analysis_states is not None:
             pick = np.random.default_rng(cfg.seed + 7).choice(
                 demo.num_frames, size=min(cfg.observer.analysis_frames, demo.num_frames), replace=False)
@@ -187,7 +189,8 @@ class ObserverRole:
                 losses.append(self.observer.train_step(frames, self.replay.states(idx), self.generator))
             return {"loss": float(np.mean(losses))}
 
-        return {f"observer_{k}": v for k, v in undo_on_divergence(self.observer, update).items()}
+        with torch_threads(self.threads):
+            return {f"observer_{k}": v for k, v in undo_on_divergence(self.observer, update).items()}
 
     def train_jointly(self, discriminator: Discriminator, frame_t: np.ndarray, frame_t1: np.ndarray,
                       next_states: np.ndarray, expert_t: np.ndarray, expert_t1: np.ndarray, seed: int) -> dict[str, float]:
@@ -209,13 +212,15 @@ class ObserverRole:
     def predict_replay(self, indices: np.ndarray) -> np.ndarray:
         """s_hat for the imitator's frames at replay indices (any shape); each frame predicted once."""
         unique, inverse = np.unique(indices, return_inverse=True)
-        pred = self.observer.predict(stacks_to_channels(self.replay.stacks(unique, self.stack)))
+        with torch_threads(self.threads):
+            pred = self.observer.predict(stacks_to_channels(self.replay.stacks(unique, self.stack)))
         return pred[inverse.reshape(np.shape(indices))]
 
     def predict_demo(self, indices: np.ndarray) -> np.ndarray:
         """s_hat for demo frames (the expert's video) at frame indices (any shape)."""
         unique, inverse = np.unique(indices, return_inverse=True)
-        pred = self.observer.predict(stacks_to_channels(self.demo.stacks(unique)))
+        with torch_threads(self.threads):
+            pred = self.observer.predict(stacks_to_channels(self.demo.stacks(unique)))
         return pred[inverse.reshape(np.shape(indices))]
 
     def analysis(self) -> dict[str, float]:
@@ -279,6 +284,9 @@ class VGAIfOSOReward(RewardModel):
         _with_absorbing_reward(metrics, self.inputs, self.discriminator)
         t3 = time.perf_counter()
         metrics.update(self.observer.analysis())
+        # Frames the observer predicted (each once), for its inference throughput beside the bare CNN's.
+        metrics["observer_inference_frames"] = float(len(np.unique(np.stack([batch.frame_t, batch.frame_t1])))
+                                                     + len(np.unique(np.stack([self.expert_t[pick], self.expert_t1[pick]]))))
         metrics.update({"time_observer_train_s": t1 - t0, "time_observer_inference_s": t2 - t1,
                         "time_discriminator_s": t3 - t2, "time_observer_analysis_s": time.perf_counter() - t3})
         return metrics
@@ -372,7 +380,8 @@ def make_reward_model(cfg: TrainConfig, state_dim: int, demo: DemoVideo, replay:
                       expert_states: ExpertStates | None, device: torch.device, rng: np.random.Generator,
                       observer: ObserverRole | None = None) -> RewardModel:
     """The reward model of `cfg.algo`. `expert_states` feeds GAIfO's D, and the observer analysis only.
-    `observer` replaces the in-process observer (the distributed runtime passes a remote one)."""
+    `observer` replaces the in-process observer (the distributed runtime passes a remote one, which holds
+    the frames: `replay` may then be None)."""
     time_limit = env_time_limit(cfg.env.id) if cfg.discriminator.absorbing_state else None
     if cfg.algo == "control-constant":
         return ConstantReward()
@@ -380,12 +389,13 @@ def make_reward_model(cfg: TrainConfig, state_dim: int, demo: DemoVideo, replay:
         if expert_states is None:
             raise ValueError("gaifo needs the expert's true states file beside the demos (it is the privileged baseline)")
         return GAIfOReward(cfg, expert_states, demo.episode_lengths, device, time_limit)
-    assert replay is not None, f"{cfg.algo} renders frames: pass the replay"
     if cfg.algo in OBSERVER_ALGOS:
         if observer is None:
+            assert replay is not None, f"{cfg.algo} renders frames: pass the replay, or the observer that holds it"
             observer = ObserverRole(cfg, state_dim, demo, replay, device, expert_states, RoleSeeds.of(cfg.seed).observer)
         return VGAIfOSOReward(cfg, state_dim, demo, observer, device, train_discriminator=cfg.algo == "vgaifo-so",
                               time_limit=time_limit)
+    assert replay is not None, f"{cfg.algo} renders frames: pass the replay"
     if cfg.algo == "vgaifo":
         return VGAIfOReward(cfg, demo, replay, device)
     if cfg.algo == "tcn":

@@ -10,6 +10,7 @@ import math
 
 import numpy as np
 
+from .config import TrainConfig
 from .frames import FrameStore
 
 
@@ -17,6 +18,17 @@ def uniform_ranks(u: np.ndarray, size: int) -> list[int]:
     """Ranks (0 = oldest held) from uniforms in [0, 1). Every store samples this way (the Redis
     script too), so the same generator draws the same records in one process and on Ray."""
     return [min(math.floor(float(x) * size), size - 1) for x in u]
+
+
+def observer_fifo_capacity(cfg: TrainConfig) -> int:
+    """Frames the observer's FIFO holds: `observer.fifo_capacity`, and never less than two batches (each
+    step adds at most two frames, its own and a reset's), so an iteration's frames are all held."""
+    return max(cfg.observer.fifo_capacity, 2 * cfg.batch_steps + cfg.env.num_envs)
+
+
+def iteration_capacity(cfg: TrainConfig) -> int:
+    """Frames that hold one iteration's transitions with their stacks' older frames: two batches."""
+    return 2 * cfg.batch_steps + 2 * cfg.env.num_envs
 
 
 class PairedReplay:

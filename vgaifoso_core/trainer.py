@@ -28,7 +28,7 @@ from .divergence import SKIPPED, TrainingDiverged
 from .imitation import ABSORBING_REWARD_KEY, OBSERVER_ALGOS, ObserverRole, make_reward_model
 from .phase_times import discriminator_seconds
 from .ppo import Policy, PPOLearner
-from .replay import PairedReplay
+from .replay import PairedReplay, observer_fifo_capacity
 from .returns import normalized_return
 from .rollout import RolloutCollector
 from .seeding import RoleSeeds, resolve_device, seed_everything
@@ -67,9 +67,7 @@ class SerialEngine:
         state_dim, action_dim = envs[0].state_dim, envs[0].action_dim
         self.replay = None
         if cfg.is_visual:
-            # Each step adds at most two frames (its own and a reset's): twice a batch always fits.
-            capacity = max(cfg.observer.fifo_capacity, 2 * cfg.batch_steps + cfg.env.num_envs)
-            self.replay = PairedReplay(capacity, envs[0].frame_shape, state_dim)
+            self.replay = PairedReplay(observer_fifo_capacity(cfg), envs[0].frame_shape, state_dim)
         self.collector = RolloutCollector(envs, self.replay, seed=seeds.rollout)
         # Each role is seeded and owns its generators as on Ray (services/learners.py), in the same order.
         self.rollout_generator = torch.Generator().manual_seed(seeds.rollout)
@@ -116,6 +114,7 @@ class SerialEngine:
                 self.acting.load_weights(self.learner.policy.weights())
         t4 = time.perf_counter()
         metrics.update(rollout_metrics(rollout.finished_episodes, rollout.frames_rendered, rewards))
+        metrics["policy_lag"] = 0  # one process alternates: PPO always learns from its own policy's actions
         metrics.update({"time_rollout_s": t1 - t0, "time_render_s": rollout.render_seconds,
                         "time_reward_model_update_s": t2 - t1, "time_reward_s": t3 - t2, "time_ppo_s": t4 - t3})
         return metrics
