@@ -29,12 +29,15 @@ from .rollout_worker import RolloutWorker
 FORWARDED_ENV = ("MUJOCO_GL", "PYOPENGL_PLATFORM", "VGAIFOSO_CACHE", "VGAIFOSO_EXPERTS")
 
 
-ACTOR_MALLOC_ENV = {"MALLOC_MMAP_THRESHOLD_": "65536"}
-"""glibc for every actor: a fixed mmap threshold. By default glibc raises it to the largest block
-freed (up to 32 MiB), after which the learners' per-minibatch arrays (megabytes each) come from the
-heap and fragment it. Measured with the soak's run (Hopper, 2 workers, 7 minutes, same code): the
-observer learner's private memory went 357 -> 723 MiB without it, and stayed at 310-317 MiB with it.
-A value already in the driver's environment or the job's is kept."""
+ACTOR_MALLOC_ENV = {"MALLOC_MMAP_THRESHOLD_": str(256 << 20), "MALLOC_TRIM_THRESHOLD_": str(256 << 20)}
+"""glibc for every actor: fixed thresholds, so that the learners' per-minibatch buffers (megabytes each)
+are reused from the heap rather than mapped afresh and faulted in on every minibatch, and the heap is
+not handed back to the kernel between minibatches only to be faulted in again. A fixed threshold also
+stops glibc's own adjustment, under which the observer learner's memory grew (357 -> 723 MiB over 7
+minutes of the soak's run) while it read minibatches from the store. A threshold of 64 KiB, which held
+memory flat too, mapped every buffer afresh: the observer's CNN then trained at 0.66 and predicted at
+0.53 of its rate with these thresholds (1 thread, batch 128). A value already in the driver's
+environment or the job's is kept."""
 
 
 def runtime_env() -> dict[str, Any]:
@@ -55,16 +58,30 @@ class ReplayActor:
     def __init__(self, capacity: int, run_id: str):
         self.store = EmbeddedStore(capacity, run_id)
 
-    def call(self, method: str, *args: Any) -> Any:
-        return getattr(self.store, method)(*args)
+    def put(self, records) -> int:
+        return self.store.put(records)
+
+    def size(self) -> int:
+        return self.store.size()
+
+    def bytes_used(self) -> int:
+        return self.store.bytes_used()
+
+    def latest_seq(self, worker_id: int) -> int | None:
+        return self.store.latest_seq(worker_id)
 
     def rejected(self) -> int:
         return self.store.rejected_count
+
+    def get_stacks(self, keys, stack: int):
+        return self.store.get_stacks(keys, stack)
 
     def sample(self, method: str, n: int, uniforms: np.ndarray, *args: Any) -> Any:
         """Sampling from uniforms the caller drew: a generator sent over would be a copy whose draws
         the caller never sees (every call would repeat the same sample), and with the caller's own
         draws a sample here is the one an in-process store would give."""
+        if method not in ("sample_keys", "sample_stacks"):
+            raise ValueError(f"not a sampling method of the store: {method!r}")
         return getattr(self.store, method)(n, *args, PredrawnUniforms(uniforms))
 
 
@@ -90,23 +107,20 @@ class RemoteStore:
     def __init__(self, handle: Any):
         self._handle = handle
 
-    def _call(self, method: str, *args: Any) -> Any:
-        return ray.get(self._handle.call.remote(method, *args))
-
     def put(self, records) -> int:
-        return self._call("put", list(records))
+        return ray.get(self._handle.put.remote(list(records)))
 
     def size(self) -> int:
-        return self._call("size")
+        return ray.get(self._handle.size.remote())
 
     def __len__(self) -> int:
         return self.size()
 
     def bytes_used(self) -> int:
-        return self._call("bytes_used")
+        return ray.get(self._handle.bytes_used.remote())
 
     def latest_seq(self, worker_id: int) -> int | None:
-        return self._call("latest_seq", worker_id)
+        return ray.get(self._handle.latest_seq.remote(worker_id))
 
     @property
     def rejected_count(self) -> int:
@@ -123,7 +137,7 @@ class RemoteStore:
         return self._sample("sample_stacks", n, rng, stack)
 
     def get_stacks(self, keys, stack):
-        return self._call("get_stacks", list(keys), stack)
+        return ray.get(self._handle.get_stacks.remote(list(keys), stack))
 
     def close(self) -> None:
         pass
@@ -164,18 +178,64 @@ class ObserverLearnerActor:
     def __init__(self, cfg, state_dim: int, demo, expert_states, store: StoreSpec, seed: int):
         self.role = ObserverLearner(cfg, state_dim, demo, expert_states, store.open, seed)
 
-    def call(self, method: str, *args: Any) -> Any:
-        return getattr(self.role, method)(*args)
+    def ingest(self, keys_new, keys_t, keys_t1):
+        return self.role.ingest(keys_new, keys_t, keys_t1)
+
+    def train(self, new_states, seed: int):
+        return self.role.train(new_states, seed)
+
+    def predict_replay(self, indices):
+        return self.role.predict_replay(indices)
+
+    def predict_demo(self, indices):
+        return self.role.predict_demo(indices)
+
+    def analysis(self):
+        return self.role.analysis()
+
+    def state_dict(self):
+        return self.role.state_dict()
+
+    def load_state_dict(self, state) -> None:
+        self.role.load_state_dict(state)
+
+
+class ObserverActorProxy:
+    """`ObserverCalls` on an `ObserverLearnerActor`: each call waits for the actor's answer."""
+
+    def __init__(self, handle: Any):
+        self._handle = handle
+
+    def train(self, new_states, seed: int):
+        return ray.get(self._handle.train.remote(new_states, seed))
+
+    def predict_replay(self, indices):
+        return ray.get(self._handle.predict_replay.remote(np.asarray(indices)))
+
+    def predict_demo(self, indices):
+        return ray.get(self._handle.predict_demo.remote(np.asarray(indices)))
+
+    def analysis(self):
+        return ray.get(self._handle.analysis.remote())
+
+    def state_dict(self):
+        return ray.get(self._handle.state_dict.remote())
+
+    def load_state_dict(self, state) -> None:
+        ray.get(self._handle.load_state_dict.remote(state))
 
 
 @ray.remote(num_cpus=0)
 class RewardLearnerActor:
     def __init__(self, cfg, state_dim: int, demo, expert_states, store: StoreSpec, seed: int, observer=None):
-        call = None if observer is None else (lambda method, *args: ray.get(observer.call.remote(method, *args)))
-        self.role = RewardLearner(cfg, state_dim, demo, expert_states, store.open, seed, observer_call=call)
+        proxy = None if observer is None else ObserverActorProxy(observer)
+        self.role = RewardLearner(cfg, state_dim, demo, expert_states, store.open, seed, observer=proxy)
 
-    def update_and_reward(self, batch):
-        return self.role.update_and_reward(batch)
+    def ingest(self, keys_new, keys_t, keys_t1):
+        return self.role.ingest(keys_new, keys_t, keys_t1)
+
+    def update_and_reward(self, batch, frames=None):
+        return self.role.update_and_reward(batch, frames)
 
     def state_dict(self):
         return self.role.state_dict()

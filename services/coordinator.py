@@ -1,10 +1,17 @@
 """The distributed engine: Ray rollout workers, the replay store, learner actors, weight broadcast.
 
-Per iteration: the policy learner's weights (version v) go out with one `ray.put` to every worker;
-each worker steps its envs, writes (state, frame) records to the store and returns its PPO share;
-the observer learner trains on the store, then (frozen) predicts states for the discriminator
-learner, which trains and rewards the batch; the policy learner runs PPO and returns version v+1. It offers the `SerialEngine` interface, so
-`ImitationTrainer`'s loop (evaluation, logs, checkpoints, stopping) is the same in both modes.
+Per iteration: each worker steps its envs with the newest policy weights it was sent, writes (state,
+frame) records to the store and returns its PPO share with the records' keys; the learner that needs
+frames copies the iteration's new records from the store once (`ingest`); the observer learner trains
+on its copy, then (frozen) predicts states for the discriminator learner, which trains and rewards the
+batch; the policy learner runs PPO and returns version v+1, which goes out with one `ray.put`.
+
+`TrainConfig.schedule` says how collection and learning take turns: "strict" waits for the learners
+before the next collection (the paper's Algorithm 1); "overlap" sends the workers off on iteration k+1
+with the weights of iteration k as soon as iteration k's batch is in, so they collect while the learners
+learn, and PPO learns from actions one version old (`policy_lag`, with the log-probs they were taken
+with). The engine offers the `SerialEngine` interface, so `ImitationTrainer`'s loop (evaluation, logs,
+checkpoints, stopping) is the same in both modes.
 """
 
 from __future__ import annotations
@@ -13,6 +20,7 @@ import sys
 import time
 import uuid
 from dataclasses import dataclass, replace
+from typing import Any
 
 import numpy as np
 import ray
@@ -133,6 +141,7 @@ class RayEngine:
         self.actor_restarts = 0
         self.records_lost = 0
         self.worker_lag: dict[int, int] = {}
+        self._next: _Collection | None = None  # the collection under way while the learners learn (overlap)
 
     @property
     def policy(self) -> Policy:
@@ -142,9 +151,16 @@ class RayEngine:
     def env_steps(self) -> int:
         return self.total_steps
 
-    def _collect(self, weights_ref) -> list[WorkerBatch]:
+    def _launch(self) -> "_Collection":
+        """Send every worker off on one collection with the newest weights (one copy in the object store)."""
+        weights_ref = ray.put(self.weights)
         steps = self.cfg.ppo.rollout_steps
-        pending = {i: w.collect.remote(steps, weights_ref) for i, w in enumerate(self.workers)}
+        return _Collection(weights_ref, {i: w.collect.remote(steps, weights_ref) for i, w in enumerate(self.workers)},
+                           self.weights.version)
+
+    def _gather(self, collection: "_Collection") -> list[WorkerBatch]:
+        steps = self.cfg.ppo.rollout_steps
+        pending = dict(collection.refs)
         out: dict[int, WorkerBatch] = {}
         while pending:
             i, ref = pending.popitem()
@@ -155,7 +171,7 @@ class RayEngine:
                 # batch never reached the store and nothing half-written is left. Ask the new one.
                 self.log(f"rollout worker {i} failed its collection ({type(exc).__name__}); waiting for it")
                 self._await_restart(i)
-                pending[i] = self.workers[i].collect.remote(steps, weights_ref)
+                pending[i] = self.workers[i].collect.remote(steps, collection.weights_ref)
         for i, part in out.items():
             if part.pid != self.worker_pids[i]:  # died and came back between two collections: nothing lost
                 self.worker_pids[i] = part.pid
@@ -190,13 +206,22 @@ class RayEngine:
     def iterate(self, iteration: int) -> dict[str, float]:
         cfg = self.cfg
         t0 = time.perf_counter()
-        weights_ref = ray.put(self.weights)  # one copy in the object store, read by every worker
-        parts = self._collect(weights_ref)
+        collection, self._next = self._next or self._launch(), None
+        parts = self._gather(collection)
         t1 = time.perf_counter()
+        if cfg.schedule == "overlap" and iteration + 1 < cfg.num_iterations:
+            self._next = self._launch()  # iteration k+1, with the weights iteration k's batch was not learned into yet
         batch, transitions = assemble(parts)
-        rewards, metrics = ray.get(self.reward_learner.update_and_reward.remote(transitions))
+        frames_ref = None
+        if cfg.is_visual:  # the frames' one trip: from the store into the learner that uses them
+            owner = self.observer_learner or self.reward_learner
+            frames_ref = owner.ingest.remote(transitions.keys_new, transitions.keys_t, transitions.keys_t1)
+            transitions = replace(transitions, keys_t=None, keys_t1=None, keys_new=None)
+        rewards, metrics = ray.get(self.reward_learner.update_and_reward.remote(transitions, frames_ref))
         rewards = rewards.reshape(batch.states.shape[0], batch.states.shape[1])
         t2 = time.perf_counter()
+        acted_version = min(p.policy_version for p in parts)
+        metrics["policy_lag"] = self.weights.version - acted_version
         if iteration >= cfg.discriminator.warmup_iterations:
             ppo_metrics, self.weights = ray.get(self.policy_learner.update.remote(
                 batch, rewards, iteration / cfg.num_iterations, metrics.get(ABSORBING_REWARD_KEY)))
@@ -208,7 +233,8 @@ class RayEngine:
         finished = [ep for p in parts for ep in p.finished_episodes]
         metrics.update(rollout_metrics(finished, sum(p.frames_rendered for p in parts), rewards))
         metrics.update({
-            "time_rollout_s": t1 - t0, "time_render_s": max(p.render_seconds for p in parts),
+            "time_rollout_s": max(p.collect_seconds for p in parts), "time_rollout_wait_s": t1 - t0,
+            "time_render_s": max(p.render_seconds for p in parts),
             "time_reward_model_update_s": t2 - t1, "time_ppo_s": t3 - t2,
             "policy_version": self.weights.version, "actor_restarts": self.actor_restarts,
             "replay_records_lost": self.records_lost, "records_written": sum(p.records_written for p in parts),
@@ -227,6 +253,7 @@ class RayEngine:
         ray.get(self.reward_learner.load_state_dict.remote(tree["reward_learner"]))
         self.weights = ray.get(self.policy_learner.weights.remote())
         self.acting.load_weights(self.weights)
+        self._next = None  # a collection started with the weights before the restore is not this run's
         self.total_steps = int(tree["env_steps"])
         self.actor_restarts = int(tree["actor_restarts"])
         self.records_lost = int(tree["replay_records_lost"])
@@ -239,13 +266,22 @@ class RayEngine:
             ray.shutdown()
 
 
+@dataclass(frozen=True)
+class _Collection:
+    """One collection under way: each worker's pending call, and the weights it was sent."""
+
+    weights_ref: Any
+    refs: dict[int, Any]
+    version: int
+
+
 def assemble(parts: list[WorkerBatch]) -> tuple[PPOBatch, TransitionBatch]:
     """Workers' [T, K] shares side by side as one [T, W*K] batch; transitions flattened row-major."""
     cat = lambda name: np.concatenate([getattr(p, name) for p in parts], axis=1)  # noqa: E731
     batch = PPOBatch(cat("states"), cat("next_states"), cat("actions"), cat("log_probs"), cat("values"),
                      cat("terminated"), cat("truncated"))
     steps, n = batch.states.shape[:2]
-    keys_t = keys_t1 = None
+    keys_t = keys_t1 = keys_new = None
     if parts[0].keys_t is not None:
         # each worker's keys are row-major over (t, its k); the batch's are row-major over (t, all envs)
         keys_t, keys_t1 = [], []
@@ -254,7 +290,9 @@ def assemble(parts: list[WorkerBatch]) -> tuple[PPOBatch, TransitionBatch]:
             for p, k_n in zip(parts, widths):
                 keys_t += p.keys_t[t * k_n:(t + 1) * k_n]
                 keys_t1 += p.keys_t1[t * k_n:(t + 1) * k_n]
+        keys_new = [key for p in parts for key in (p.keys_new or [])]
     transitions = TransitionBatch(
         states=batch.states.reshape(steps * n, -1), next_states=batch.next_states.reshape(steps * n, -1),
-        time_index=cat("time_index").reshape(-1), terminated=batch.terminated.reshape(-1), keys_t=keys_t, keys_t1=keys_t1)
+        time_index=cat("time_index").reshape(-1), terminated=batch.terminated.reshape(-1), keys_t=keys_t, keys_t1=keys_t1,
+        keys_new=keys_new)
     return batch, transitions

@@ -64,6 +64,9 @@ EVAL_MEAN_RETURN = "vgaifoso_eval_mean_return"
 """Mean true environment return of the last evaluation (reward units; gauge)."""
 POLICY_VERSION = "vgaifoso_policy_version"
 """Version of the newest policy weights broadcast by the coordinator (version number; gauge)."""
+POLICY_LAG = "vgaifoso_policy_lag"
+"""Versions between the policy PPO starts its update from and the one the batch acted with: 0 under the
+strict schedule, 1 when collection overlaps learning (versions; gauge)."""
 WORKER_VERSION_LAG = "vgaifoso_worker_policy_version_lag"
 """Newest policy version minus the version a worker acts with, by `worker` (versions; gauge)."""
 ITERATION_PHASE_SECONDS = "vgaifoso_iteration_phase_seconds"
@@ -90,7 +93,8 @@ SIDES = ("imitator", "expert", "both")
 LOSSES = ("observer_mse", "discriminator", "ppo_policy", "ppo_value", "joint")
 """Values of the `loss` label."""
 PHASES = ("rollout", "render", "observer_train", "observer_inference", "discriminator", "ppo", "eval", "checkpoint")
-"""Values of the `phase` label; `render` is a part of `rollout`, the others do not overlap."""
+"""Values of the `phase` label; `render` is a part of `rollout`; under the overlapped schedule `rollout`
+runs beside the learners' phases, under the strict one no two phases overlap."""
 PHASE_BUCKETS = (0.01, 0.03, 0.1, 0.3, 1.0, 3.0, 10.0, 30.0, 100.0, 300.0, 1000.0)
 """Histogram bounds in seconds: phases here take from milliseconds (discriminator) to minutes (eval)."""
 
@@ -128,6 +132,7 @@ SPECS: tuple[MetricSpec, ...] = (
     MetricSpec(EVAL_NORMALIZED_RETURN, "gauge", "Normalized return of the last evaluation (0 random, 1 demonstrator)."),
     MetricSpec(EVAL_MEAN_RETURN, "gauge", "Mean true environment return of the last evaluation."),
     MetricSpec(POLICY_VERSION, "gauge", "Version of the newest policy weights broadcast."),
+    MetricSpec(POLICY_LAG, "gauge", "Policy versions between PPO's starting point and the batch's actions."),
     MetricSpec(WORKER_VERSION_LAG, "gauge", "Newest policy version minus the version a worker acts with.",
                labels=("worker",)),
     MetricSpec(ITERATION_PHASE_SECONDS, "histogram", "Seconds one iteration spent in a phase.", unit="seconds",
@@ -176,6 +181,7 @@ _GAUGES: dict[str, tuple[str, dict[str, str]]] = {
     "eval_mean_return": (EVAL_MEAN_RETURN, {}),
     "wall_time_s": (RUN_WALL_SECONDS, {}),
     "policy_version": (POLICY_VERSION, {}),
+    "policy_lag": (POLICY_LAG, {}),
     "replay_records": (REPLAY_RECORDS, {}),
     "replay_bytes": (REPLAY_BYTES, {}),
     **{f"{learner}_samples_per_s": (LEARNER_THROUGHPUT, {"learner": learner}) for learner in LEARNERS},

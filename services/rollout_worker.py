@@ -11,6 +11,7 @@ for monitoring).
 from __future__ import annotations
 
 import os
+import time
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -43,9 +44,11 @@ class WorkerBatch:
     time_index: np.ndarray  # [T, K] steps into the episode at s_{t+1}
     keys_t: list[Key] | None  # [T*K] row-major (t, k): the record showing s_t (visual algorithms)
     keys_t1: list[Key] | None  # the record showing s_{t+1}
+    keys_new: list[Key] | None = None  # the records this collection wrote, in frame order
     finished_episodes: list[tuple[float, int]] = field(default_factory=list)
     frames_rendered: int = 0
     render_seconds: float = 0.0
+    collect_seconds: float = 0.0  # the whole collection in the worker: stepping, rendering, acting, the put
     records_written: int = 0
     last_seq: int = -1
     pid: int = field(default_factory=os.getpid)  # the process that collected it: a new one means a restart
@@ -86,6 +89,7 @@ class RolloutWorker:
         return adopted
 
     def collect(self, steps: int, weights: PolicyWeights | None = None) -> WorkerBatch:
+        start = time.perf_counter()
         if weights is not None:
             self.set_weights(weights)
         rollout = self.collector.collect(self.policy, steps, self.generator)
@@ -93,18 +97,20 @@ class RolloutWorker:
         n_envs = b.states.shape[1]
         keys_t: list[Key] | None = None
         keys_t1: list[Key] | None = None
+        keys_new: list[Key] | None = None
         written = 0
         if self._local is not None:
             keys_t, keys_t1, records = self._records(rollout, n_envs)
+            keys_new = [r.key for r in records]
             written = self.store.put(records) if records else 0
         return WorkerBatch(
             worker_id=self.worker_id, policy_version=self.policy.version,
             states=b.states, next_states=b.next_states, actions=b.actions, log_probs=b.log_probs, values=b.values,
             terminated=b.terminated, truncated=b.truncated,
             time_index=rollout.transitions.time_index.reshape(steps, n_envs),
-            keys_t=keys_t, keys_t1=keys_t1, finished_episodes=rollout.finished_episodes,
+            keys_t=keys_t, keys_t1=keys_t1, keys_new=keys_new, finished_episodes=rollout.finished_episodes,
             frames_rendered=rollout.frames_rendered, render_seconds=rollout.render_seconds,
-            records_written=written, last_seq=self._seq,
+            records_written=written, last_seq=self._seq, collect_seconds=time.perf_counter() - start,
         )
 
     def _records(self, rollout, n_envs: int) -> tuple[list[Key], list[Key], list[StepRecord]]:

@@ -235,12 +235,15 @@ TRAINING_ROWS = [
     ]),
     Row("Runtime", [
         Panel("Policy version lag per worker",
-              "Newest policy version minus the one each rollout worker acted with; 1 is the synchronous loop's "
-              "normal value (workers act, then PPO makes the next version).",
-              [Target(f"{m.WORKER_VERSION_LAG}{RUN}", "worker {{worker}} {{run}}")], width=8, decimals=0),
+              "Newest policy version minus the one each rollout worker acted with; 1 is the strict schedule's "
+              "normal value (workers act, then PPO makes the next version), 2 the overlapped one's. 'PPO lag': "
+              "versions between the policy PPO starts from and the batch's actions (0 strict, 1 overlapped).",
+              [Target(f"{m.WORKER_VERSION_LAG}{RUN}", "worker {{worker}} {{run}}"),
+               Target(f"{m.POLICY_LAG}{RUN}", "PPO lag {{run}}")], width=8, decimals=0),
         Panel("Share of wall time by phase",
               "Seconds spent per second of wall time in each phase (rate of the histogram's _sum), stacked; "
-              "'render' is left out because it is a part of 'rollout'.",
+              "'render' is left out because it is a part of 'rollout'; under the overlapped schedule 'rollout' runs "
+              "beside the learners' phases, so the stack can pass 100%.",
               [Target(f"sum by (phase) ({rate(PHASE_SUM, sel(phase='!render'))})", "{{phase}}")],
               unit="percentunit", stack=True, width=8),
         Panel("Iteration time by phase (mean)", "Mean seconds one iteration spent in each phase (_sum / _count).",

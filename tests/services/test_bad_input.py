@@ -393,9 +393,10 @@ def test_resume_with_a_larger_total_trains_the_finished_run_on(tmp_path, tiny_ru
 
 
 def test_corrupt_records_in_redis_are_skipped_and_counted_and_the_iteration_goes_on(redis_server, ip_demos):
-    """Garbage bytes and a newer schema under a record's key: the learners skip them (never raise), an
-    iteration still scores every transition, and the counter the exporter serves adds up the skips of
-    both learners' store clients (in Ray each learner actor opens the store itself)."""
+    """Garbage bytes and a newer schema under a record's key: the observer learner's mirror skips them
+    (never raises) as it copies the history in, an iteration still scores every transition, and the
+    counter the exporter serves adds up the skips of both learners' store clients (in Ray each learner
+    actor opens the store itself)."""
     from services.coordinator import assemble
     from services.metrics import REPLAY_RECORDS_REJECTED_TOTAL, MetricsExporter
     from services.replay import RedisStore
@@ -411,7 +412,7 @@ def test_corrupt_records_in_redis_are_skipped_and_counted_and_the_iteration_goes
         older = worker.collect(64)
         part = worker.collect(64)  # this iteration's batch; the older records are history the observer samples
         # Corrupt a third of the history, but no record this iteration's stacks start from: an unreadable
-        # newest frame of the batch cannot be scored (the view refuses it), unlike one drawn as a sample.
+        # newest frame of the batch cannot be scored (the mirror refuses it), unlike a sample's record.
         needed = set(part.keys_t) | set(part.keys_t1)
         history = sorted(set(older.keys_t1) - needed)[::3]
         assert len(history) >= 40
@@ -424,11 +425,13 @@ def test_corrupt_records_in_redis_are_skipped_and_counted_and_the_iteration_goes
                     table = msgpack.unpackb(raw.get(key))
                     table["schema"] += 1  # a record of a newer writer
                     raw.set(key, msgpack.packb(table, use_bin_type=True))
-        _, learner = split_learners(cfg, part, ip_demos, observer_store, reward_store)
+        observer, learner = split_learners(cfg, part, ip_demos, observer_store, reward_store)
+        assert observer.mirror.ingest(older.keys_new) == older.records_written - len(history)  # skipped
         _, transitions = assemble([part])
-        rewards, metrics = learner.update_and_reward(transitions)
+        frames = observer.ingest(transitions.keys_new, transitions.keys_t, transitions.keys_t1)
+        rewards, metrics = learner.update_and_reward(transitions, frames)
         assert rewards.shape == (64 * cfg.env.num_envs,) and np.all(np.isfinite(rewards))
-        assert observer_store.rejected_count > 0  # the observer drew some and drew again
+        assert observer_store.rejected_count == len(history)  # each read once, when the mirror copied it
         assert metrics["replay_rejected_records"] == observer_store.rejected_count + reward_store.rejected_count
         assert "observer_replay_rejected_records" not in metrics  # folded into the one counter
         exporter = MetricsExporter(run=run_id, algo=cfg.algo, env=cfg.env.id)

@@ -80,6 +80,26 @@ def test_ray_engine_runs_and_broadcasts_versions(algo, ip_demos, tmp_path, local
 
 
 @pytest.mark.slow
+def test_overlapped_schedule_collects_the_next_batch_while_the_learners_learn(ip_demos, tmp_path, local_ray):
+    """Under `schedule = "overlap"` iteration k+1 is collected with the weights iteration k started from:
+    PPO learns from actions one version old (0 on the first iteration), the workers lag one more, and the
+    next batch is already in when the coordinator asks for it."""
+    t = trainer("vgaifo-so", ip_demos, tmp_path, schedule="overlap", total_steps=768)  # 3 iterations
+    rows = [t._iteration() for _ in range(3)]
+    assert [r["policy_lag"] for r in rows] == [0, 1, 1]
+    assert [r["worker_0_version_lag"] for r in rows] == [1, 2, 2]
+    assert [r["policy_version"] for r in rows] == [1, 2, 3]
+    assert [r["env_steps"] for r in rows] == [256, 512, 768]  # steps count when learned from, not when collected
+    assert t.engine._next is None  # the last iteration of the run sends no collection off
+    assert all(np.isfinite(r["observer_loss"]) and np.isfinite(r["ppo_policy_loss"]) for r in rows)
+    # the strict schedule on the same seed: PPO always starts from the policy that acted
+    strict = trainer("vgaifo-so", ip_demos, tmp_path / "strict")
+    assert [strict._iteration()["policy_lag"] for _ in range(2)] == [0, 0]
+    t.engine.close()
+    strict.engine.close()
+
+
+@pytest.mark.slow
 def test_killed_worker_is_restarted_and_counted(ip_demos, tmp_path, local_ray):
     t = trainer("gaifo", ip_demos, tmp_path)
     t._iteration()

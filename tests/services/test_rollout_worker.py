@@ -1,4 +1,4 @@
-"""The rollout worker and the store view, without Ray: records in the store rebuild exactly the
+"""The rollout worker and the learners' mirrors, without Ray: records in the store rebuild exactly the
 stacks each env saw, keys survive a worker restart, and the core's reward models read the store."""
 
 from __future__ import annotations
@@ -9,9 +9,9 @@ import pytest
 from conftest import tiny_config
 from services.coordinator import assemble, cpus_per_worker, gpus_per_learner
 from services.learners import RewardLearner
+from services.replay_mirror import ReplayMirror
 from services.replay import EmbeddedStore
 from services.rollout_worker import RolloutWorker
-from services.store_view import StoreReplayView
 from test_rollout import StackRecorder
 from vgaifoso_core.demos import StatesPurpose, load_demo_video, load_expert_states
 
@@ -61,12 +61,22 @@ def test_assemble_orders_keys_like_the_batch():
     np.testing.assert_array_equal(transitions.next_states, batch.next_states.reshape(32, -1))
 
 
-def test_view_refuses_evicted_records_with_the_fix():
+def test_mirror_refuses_evicted_records_with_the_fix():
     store = EmbeddedStore(30, "t")
     part = RolloutWorker(0, tiny_config("vgaifo-so"), store, run_id="t", seed=0).collect(40)
-    view = StoreReplayView(store, 3)
+    mirror = ReplayMirror(store, 100, (64, 64, 3), part.states.shape[2])
+    assert mirror.ingest(part.keys_new) == 30  # the store kept its newest 30
     with pytest.raises(LookupError, match="fifo_capacity"):
-        view.stacks(view.register(part.keys_t1[:5]), 3)
+        mirror.indices(part.keys_t1[:5])
+
+
+def test_worker_reports_the_records_it_wrote_in_frame_order():
+    store = EmbeddedStore(10_000, "t")
+    part = RolloutWorker(0, tiny_config("vgaifo-so"), store, run_id="t", seed=0).collect(30)
+    assert len(part.keys_new) == part.records_written == store.size()
+    seqs = [r.seq for r in store.get_records(part.keys_new)]
+    assert seqs == sorted(seqs)  # the order the serial engine's replay holds the frames in
+    assert set(part.keys_t) | set(part.keys_t1) <= set(part.keys_new)
 
 
 @pytest.mark.parametrize("algo", ["vgaifo-so", "vgaifo", "tcn", "gaifo"])
@@ -76,9 +86,16 @@ def test_reward_learner_runs_the_core_models_on_the_store(algo, ip_demos):
     part = RolloutWorker(0, cfg, store if cfg.is_visual else None, run_id="t", seed=0).collect(64)
     video = load_demo_video(ip_demos)
     states = load_expert_states(ip_demos, video, StatesPurpose.GAIFO_PRIVILEGED) if algo == "gaifo" else None
-    learner = RewardLearner(cfg, part.states.shape[2], video, states, lambda: store, seed=0)
+    observer = None
+    if algo == "vgaifo-so":
+        observer, learner = split_learners(cfg, part, ip_demos, store, store)
+    else:
+        learner = RewardLearner(cfg, part.states.shape[2], video, states, lambda: store, seed=0)
     _, transitions = assemble([part])
-    rewards, metrics = learner.update_and_reward(transitions)
+    frames = None
+    if cfg.is_visual:
+        frames = (observer or learner).ingest(transitions.keys_new, transitions.keys_t, transitions.keys_t1)
+    rewards, metrics = learner.update_and_reward(transitions, frames)
     assert rewards.shape == (64 * cfg.env.num_envs,) and np.all(np.isfinite(rewards))
     if algo in ("vgaifo-so", "vgaifo", "gaifo"):
         assert 0.0 <= metrics["discriminator_accuracy"] <= 1.0
@@ -94,23 +111,27 @@ def split_learners(cfg, part, ip_demos, observer_store, reward_store):
     states = load_expert_states(ip_demos, video, StatesPurpose.OBSERVER_ANALYSIS)
     observer = ObserverLearner(cfg, part.states.shape[2], video, states, lambda: observer_store, seed=1)
     return observer, RewardLearner(cfg, part.states.shape[2], video, None, lambda: reward_store, seed=0,
-                                   observer_call=lambda method, *args: getattr(observer, method)(*args))
+                                   observer=observer)
 
 
 def test_discriminator_learner_with_a_separate_observer_learner(ip_demos):
-    """The split of the Ray runtime, in one process: the observer learner reads the store by record key."""
+    """The split of the Ray runtime, in one process: the observer learner mirrors the store and the
+    discriminator learner addresses its frames by the mirror's indices."""
     cfg = tiny_config("vgaifo-so")
     store = EmbeddedStore(10_000, "t")
     part = RolloutWorker(0, cfg, store, run_id="t", seed=0).collect(64)
     observer, learner = split_learners(cfg, part, ip_demos, store, store)
     _, transitions = assemble([part])
-    rewards, metrics = learner.update_and_reward(transitions)
+    frame_t, frame_t1 = observer.ingest(transitions.keys_new, transitions.keys_t, transitions.keys_t1)
+    rewards, metrics = learner.update_and_reward(transitions, (frame_t, frame_t1))
     assert rewards.shape == (128,) and np.all(rewards > 0)
     assert metrics["observer_loss"] > 0 and "observer_l2_error_expert" in metrics
     assert observer.role.observer.updates == cfg.observer.epochs * cfg.observer.minibatches_per_epoch
-    # the observer's own predictions for the batch are what the discriminator was fed
-    keys = transitions.keys_t1
-    s_hat = observer.predict_keys(keys, (len(keys),))
+    assert len(observer.mirror) == part.records_written
+    # the mirror holds the states the workers wrote, and the observer's own predictions for the batch
+    # are what the discriminator was fed
+    np.testing.assert_array_equal(observer.mirror.replay.states(frame_t1), transitions.next_states)
+    s_hat = observer.predict_replay(frame_t1)
     np.testing.assert_allclose(learner.model._imitator_inputs[:, s_hat.shape[1]:], s_hat)
 
 
