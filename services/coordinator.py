@@ -155,8 +155,7 @@ class RayEngine:
         """Send every worker off on one collection with the newest weights (one copy in the object store)."""
         weights_ref = ray.put(self.weights)
         steps = self.cfg.ppo.rollout_steps
-        return _Collection(weights_ref, {i: w.collect.remote(steps, weights_ref) for i, w in enumerate(self.workers)},
-                           self.weights.version)
+        return _Collection(weights_ref, {i: w.collect.remote(steps, weights_ref) for i, w in enumerate(self.workers)})
 
     def _gather(self, collection: "_Collection") -> list[WorkerBatch]:
         steps = self.cfg.ppo.rollout_steps
@@ -272,7 +271,6 @@ class _Collection:
 
     weights_ref: Any
     refs: dict[int, Any]
-    version: int
 
 
 def assemble(parts: list[WorkerBatch]) -> tuple[PPOBatch, TransitionBatch]:
