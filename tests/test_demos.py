@@ -24,6 +24,7 @@ from vgaifoso_core.demos import (
     save_demos,
     states_path_for,
 )
+from vgaifoso_core.frames import stacks_to_channels
 
 H, W, K = 16, 20, 3
 LENGTHS = (4, 2, 5)  # frames per episode
@@ -156,6 +157,12 @@ def test_stacks_padded_at_episode_start_and_never_cross() -> None:
     assert (allx <= np.arange(v.num_frames)[:, None]).all()
     with pytest.raises(IndexError):
         v.stacks([v.num_frames])
+    # The CNN's layout of the same stacks, and of longer spans (VGAIfO's k+1 frames)
+    np.testing.assert_array_equal(v.channel_stacks(np.arange(v.num_frames)), stacks_to_channels(v.stacks(np.arange(v.num_frames))))
+    span = v.channel_stacks(np.array([3, 5]), K + 1)
+    assert span.shape == (2, H, W, 3 * (K + 1)) and span[:, 0, 0, ::3].tolist() == [[0, 1, 2, 3], [4, 4, 4, 5]]
+    with pytest.raises(IndexError):
+        v.channel_stacks([v.num_frames])
 
 
 def test_transitions_never_cross_episodes() -> None:

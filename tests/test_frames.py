@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from vgaifoso_core.frames import FrameStore, stack_indices, stacks_to_channels
+from vgaifoso_core.frames import FrameStore, gather_channels, stack_indices, stacks_to_channels
 from vgaifoso_core.replay import PairedReplay
 
 
@@ -58,6 +58,23 @@ def test_stacks_to_channels_orders_oldest_first():
     ch = stacks_to_channels(s)
     assert ch.shape == (1, 4, 4, 9)
     assert ch[0, 0, 0].tolist() == [1, 1, 1, 2, 2, 2, 3, 3, 3]
+
+
+def test_channel_stacks_are_the_stacks_laid_out_for_the_cnn():
+    """One pass into the channels-last layout gives exactly stacks_to_channels of the stacks."""
+    store = FrameStore(100, (4, 4, 3))
+    a0 = store.add(frame(1))
+    a1 = store.add(frame(2), previous=a0)
+    store.add(frame(7))  # another episode between them
+    store.add(frame(3), previous=a1)
+    got = store.channel_stacks(np.array([3, 0]), 3)
+    assert got.shape == (2, 4, 4, 9)
+    assert got[:, 0, 0].tolist() == [[1, 1, 1, 2, 2, 2, 3, 3, 3], [1, 1, 1, 1, 1, 1, 1, 1, 1]]
+    np.testing.assert_array_equal(got, stacks_to_channels(store.stacks(np.array([3, 0]), 3)))
+    rng = np.random.default_rng(0)
+    frames = rng.integers(0, 256, (20, 4, 4, 3), dtype=np.uint8)
+    gather = rng.integers(0, 20, (6, 4))
+    np.testing.assert_array_equal(gather_channels(frames, gather), stacks_to_channels(frames[gather]))
 
 
 def test_paired_replay_keeps_states_beside_frames():

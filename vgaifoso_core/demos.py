@@ -34,7 +34,7 @@ from typing import Any
 import numpy as np
 
 from vgaifoso_core.config import CameraConfig, EnvConfig
-from vgaifoso_core.frames import stack_indices
+from vgaifoso_core.frames import gather_channels, stack_indices
 
 DEMO_SCHEMA_VERSION = 1
 """Version of both file layouts; bumped whenever a reader of the old layout would misread the new."""
@@ -230,11 +230,18 @@ class DemoVideo:
 
         At an episode's start the first frame is repeated; a stack never reaches into the episode before.
         """
+        return self.frames[self._stack_gather(indices, self.frame_stack)]
+
+    def channel_stacks(self, indices: np.ndarray | Sequence[int], stack: int | None = None) -> np.ndarray:
+        """The stacks of `stacks` (or of `stack` frames) as CNN input, [B, H, W, k*3] (`gather_channels`)."""
+        return gather_channels(self.frames, self._stack_gather(indices, self.frame_stack if stack is None else stack))
+
+    def _stack_gather(self, indices: np.ndarray | Sequence[int], stack: int) -> np.ndarray:
+        """[B, stack] frame indices of the stacks ending at `indices`, checked to lie in the video."""
         idx = np.asarray(indices, dtype=np.int64).reshape(-1)
         if idx.size and (idx.min() < 0 or idx.max() >= self.num_frames):
             raise IndexError(f"frame indices [{idx.min()}, {idx.max()}] outside [0, {self.num_frames - 1}]")
-        gather = stack_indices(idx, self.frame_episode_start[idx], self.frame_stack)
-        return self.frames[gather]
+        return stack_indices(idx, self.frame_episode_start[idx], stack)
 
     def first(self, n: int) -> DemoVideo:
         """The first n episodes (the paper's 1/5/10/20-demonstration settings)."""

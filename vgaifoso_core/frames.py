@@ -7,6 +7,8 @@ first frame repeated where t < k-1 (the padding the paper's frame stacking impli
 
 from __future__ import annotations
 
+from typing import Protocol
+
 import numpy as np
 
 
@@ -21,6 +23,25 @@ def stack_indices(frame_index: np.ndarray, episode_start: np.ndarray, stack: int
     offsets = np.arange(stack - 1, -1, -1, dtype=np.int64)  # k-1, ..., 0
     idx = frame_index[:, None] - offsets[None, :]
     return np.maximum(idx, episode_start[:, None])
+
+
+def gather_channels(frames: np.ndarray, gather: np.ndarray) -> np.ndarray:
+    """[B, H, W, k*C] uint8: the frames at `gather` [B, k] (indices into `frames` [N, H, W, C]), oldest
+    first, laid out channels-last in one pass. The same array as `stacks_to_channels(frames[gather])`
+    without the [B, k, H, W, C] copy in between: an iteration's predictions move a third fewer bytes."""
+    b, k = gather.shape
+    h, w, c = frames.shape[1:]
+    out = np.empty((b, h, w, k, c), dtype=frames.dtype)
+    for j in range(k):
+        out[:, :, :, j, :] = frames[gather[:, j]]
+    return out.reshape(b, h, w, k * c)
+
+
+class FrameSource(Protocol):
+    """Frame stacks by index, channels-last for the CNNs: the imitator's replay (its own, or a learner's
+    mirror of the store) and the expert's demo video."""
+
+    def channel_stacks(self, indices: np.ndarray, stack: int) -> np.ndarray: ...
 
 
 def stacks_to_channels(stacks: np.ndarray) -> np.ndarray:
@@ -42,7 +63,9 @@ class FrameStore:
     def __init__(self, capacity: int, frame_shape: tuple[int, int, int]):
         self.capacity = int(capacity)
         self.frame_shape = tuple(frame_shape)
-        self._frames = np.zeros((self.capacity, *self.frame_shape), dtype=np.uint8)
+        # Filled, not only reserved: a ring that grew page by page as it filled would look like a leak
+        # to anyone watching the process's memory over its first capacity's worth of frames.
+        self._frames = np.full((self.capacity, *self.frame_shape), 0, dtype=np.uint8)
         self._previous = np.zeros(self.capacity, dtype=np.int64)
         self._next = 0  # global index of the next frame to write
 
@@ -92,6 +115,10 @@ class FrameStore:
     def stacks(self, indices: np.ndarray, stack: int) -> np.ndarray:
         """Frame stacks ending at the global indices, [B, stack, H, W, C], oldest frame first."""
         return self._frames[self.stack_indices(indices, stack) % self.capacity]
+
+    def channel_stacks(self, indices: np.ndarray, stack: int) -> np.ndarray:
+        """The same stacks as CNN input, [B, H, W, stack*C] (`gather_channels`)."""
+        return gather_channels(self._frames, self.stack_indices(indices, stack) % self.capacity)
 
     def _check(self, indices: np.ndarray) -> None:
         if indices.size and (indices.min() < self.oldest or indices.max() > self.newest):

@@ -21,8 +21,9 @@ from .demos import DemoVideo, ExpertStates
 from .divergence import undo_on_divergence
 from .discriminator import Discriminator
 from .envs import env_time_limit
-from .frames import stack_indices, stacks_to_channels
+from .frames import FrameSource
 from .joint import joint_steps
+from .networks import INFERENCE_CHUNK
 from .observer import StateObserver, mean_l2_error
 from .replay import PairedReplay
 from .seeding import RoleSeeds, learner_threads, torch_threads
@@ -185,7 +186,7 @@ class ObserverRole:
             losses = []
             for _ in range(ocfg.epochs * ocfg.minibatches_per_epoch):
                 idx = self.replay.sample_indices(ocfg.batch_size, rng)
-                frames = stacks_to_channels(self.replay.stacks(idx, self.stack))
+                frames = self.replay.channel_stacks(idx, self.stack)
                 losses.append(self.observer.train_step(frames, self.replay.states(idx), self.generator))
             return {"loss": float(np.mean(losses))}
 
@@ -203,24 +204,28 @@ class ObserverRole:
             for _ in range(ocfg.epochs * ocfg.minibatches_per_epoch):
                 i = rng.integers(0, len(frame_t), size=ocfg.batch_size)
                 e = rng.integers(0, len(expert_t), size=ocfg.batch_size)
-                yield (stacks_to_channels(self.replay.stacks(frame_t[i], self.stack)),
-                       stacks_to_channels(self.replay.stacks(frame_t1[i], self.stack)), next_states[i],
-                       stacks_to_channels(self.demo.stacks(expert_t[e])), stacks_to_channels(self.demo.stacks(expert_t1[e])))
+                yield (self.replay.channel_stacks(frame_t[i], self.stack), self.replay.channel_stacks(frame_t1[i], self.stack),
+                       next_states[i], self.demo.channel_stacks(expert_t[e]), self.demo.channel_stacks(expert_t1[e]))
 
         return {f"joint_{k}": v for k, v in joint_steps(self.observer, discriminator, minibatches(), ocfg.joint_weight).items()}
 
     def predict_replay(self, indices: np.ndarray) -> np.ndarray:
         """s_hat for the imitator's frames at replay indices (any shape); each frame predicted once."""
-        unique, inverse = np.unique(indices, return_inverse=True)
-        with torch_threads(self.threads):
-            pred = self.observer.predict(stacks_to_channels(self.replay.stacks(unique, self.stack)))
-        return pred[inverse.reshape(np.shape(indices))]
+        return self._predict(self.replay, indices)
 
     def predict_demo(self, indices: np.ndarray) -> np.ndarray:
         """s_hat for demo frames (the expert's video) at frame indices (any shape)."""
+        return self._predict(self.demo, indices)
+
+    def _predict(self, source: FrameSource, indices: np.ndarray) -> np.ndarray:
+        """s_hat at `indices` (any shape) of `source`, each frame predicted once, its stacks gathered a
+        chunk at a time: an iteration's 4000 stacks never sit in memory together."""
         unique, inverse = np.unique(indices, return_inverse=True)
+        stack, chunk = self.stack, INFERENCE_CHUNK
         with torch_threads(self.threads):
-            pred = self.observer.predict(stacks_to_channels(self.demo.stacks(unique)))
+            parts = [self.observer.predict(source.channel_stacks(unique[i:i + chunk], stack))
+                     for i in range(0, len(unique), chunk)]
+        pred = np.concatenate(parts) if parts else np.zeros((0, self.observer.target_rms.mean.shape[0]))
         return pred[inverse.reshape(np.shape(indices))]
 
     def analysis(self) -> dict[str, float]:
@@ -318,12 +323,11 @@ class VGAIfOReward(RewardModel):
         _, self.expert_t1 = demo.transitions()
 
     def _imitator(self, batch) -> np.ndarray:
-        return stacks_to_channels(self.replay.stacks(batch.frame_t1, self.span))
+        return self.replay.channel_stacks(batch.frame_t1, self.span)
 
     def update(self, batch, rng, generator):
         pick = self.expert_t1[rng.integers(0, len(self.expert_t1), size=self.cfg.observer.expert_transitions_per_iteration)]
-        gather = stack_indices(pick, self.demo.frame_episode_start[pick], self.span)
-        expert = stacks_to_channels(self.demo.frames[gather])
+        expert = self.demo.channel_stacks(pick, self.span)
         d_metrics = self.discriminator.update(self._imitator(batch), expert, rng, generator)
         return {f"discriminator_{k}": v for k, v in d_metrics.items()}
 

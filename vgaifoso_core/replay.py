@@ -59,6 +59,9 @@ class PairedReplay:
     def stacks(self, indices: np.ndarray, stack: int) -> np.ndarray:
         return self.frames.stacks(indices, stack)
 
+    def channel_stacks(self, indices: np.ndarray, stack: int) -> np.ndarray:
+        return self.frames.channel_stacks(indices, stack)
+
     def sample_indices(self, batch_size: int, rng: np.random.Generator) -> np.ndarray:
         """Uniform over the frames held."""
         return self.frames.oldest + np.asarray(uniform_ranks(rng.random(batch_size), len(self.frames)), dtype=np.int64)
