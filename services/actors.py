@@ -29,15 +29,15 @@ from .rollout_worker import RolloutWorker
 FORWARDED_ENV = ("MUJOCO_GL", "PYOPENGL_PLATFORM", "VGAIFOSO_CACHE", "VGAIFOSO_EXPERTS")
 
 
-ACTOR_MALLOC_ENV = {"MALLOC_MMAP_THRESHOLD_": str(256 << 20), "MALLOC_TRIM_THRESHOLD_": str(256 << 20)}
-"""glibc for every actor: fixed thresholds, so that the learners' per-minibatch buffers (megabytes each)
-are reused from the heap rather than mapped afresh and faulted in on every minibatch, and the heap is
-not handed back to the kernel between minibatches only to be faulted in again. A fixed threshold also
-stops glibc's own adjustment, under which the observer learner's memory grew (357 -> 723 MiB over 7
-minutes of the soak's run) while it read minibatches from the store. A threshold of 64 KiB, which held
-memory flat too, mapped every buffer afresh: the observer's CNN then trained at 0.66 and predicted at
-0.53 of its rate with these thresholds (1 thread, batch 128). A value already in the driver's
-environment or the job's is kept."""
+ACTOR_MALLOC_ENV = {"MALLOC_MMAP_THRESHOLD_": str(32 << 20), "MALLOC_TRIM_THRESHOLD_": str(64 << 20)}
+"""glibc for every actor: fixed thresholds at the ceiling glibc's own adjustment reaches (mmap 32 MiB,
+trim 64 MiB), so that the learners' buffers of a few megabytes (activations, gathered stacks) are reused
+from the heap rather than mapped and faulted in afresh on every minibatch, and the adjustment itself
+is off. At the earlier 64 KiB threshold every buffer was mapped afresh: the observer's CNN trained at
+0.66 and predicted at 0.53 of its rate (1 thread, batch 128). The one larger buffer, the observer's
+float input (19 MB), is reused by the observer itself (`FrameInputBuffer`): allocated per minibatch,
+it grew the observer learner's heap by one such block every few iterations (the soak test saw +10-19%
+in 60 s). A value already in the driver's environment or the job's is kept."""
 
 
 def runtime_env() -> dict[str, Any]:

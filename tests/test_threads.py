@@ -8,7 +8,7 @@ import numpy as np
 import torch
 
 from vgaifoso_core.config import CPUS_ENV
-from vgaifoso_core.networks import frames_to_tensor
+from vgaifoso_core.networks import FrameInputBuffer, frames_to_tensor
 from vgaifoso_core.seeding import learner_threads, torch_threads
 
 
@@ -42,3 +42,18 @@ def test_frames_to_tensor_is_the_channels_last_view_of_the_scaled_frames():
     readonly = frames.copy()
     readonly.setflags(write=False)  # Ray's object store hands arrays over read-only
     assert torch.equal(frames_to_tensor(readonly, torch.device("cpu")), reference)
+
+
+def test_frame_input_buffer_gives_frames_to_tensor_in_one_reused_buffer():
+    rng = np.random.default_rng(0)
+    to_input = FrameInputBuffer(torch.device("cpu"))
+    big = rng.integers(0, 256, (5, 4, 4, 9), dtype=np.uint8)
+    small = rng.integers(0, 256, (3, 4, 4, 9), dtype=np.uint8)
+    first = to_input(big)
+    assert torch.equal(first, frames_to_tensor(big, torch.device("cpu")))
+    pointer = first.data_ptr()
+    second = to_input(small)  # fits: the same memory, no new allocation
+    assert second.data_ptr() == pointer and torch.equal(second, frames_to_tensor(small, torch.device("cpu")))
+    assert second.is_contiguous(memory_format=torch.channels_last)
+    other = to_input(rng.integers(0, 256, (2, 8, 8, 9), dtype=np.uint8))  # another frame size: a new buffer
+    assert other.shape == (2, 9, 8, 8)

@@ -81,6 +81,28 @@ def frames_to_tensor(frames: np.ndarray, device: torch.device) -> torch.Tensor:
     return x.permute(0, 3, 1, 2)
 
 
+class FrameInputBuffer:
+    """`frames_to_tensor` into one float buffer reused from call to call: the same values, without a
+    fresh 19 MB allocation per minibatch (128 stacks of 9 channels at 64x64), which fragmented the
+    learners' heaps (the observer learner grew by one such block every few iterations) or, mapped
+    afresh each time, cost a third of inference's rate. The tensor returned is a view of the buffer,
+    valid until the next call: one forward (and its backward) per call."""
+
+    def __init__(self, device: torch.device):
+        self.device = device
+        self._buffer: torch.Tensor | None = None
+
+    def __call__(self, frames: np.ndarray) -> torch.Tensor:
+        with warnings.catch_warnings():
+            warnings.filterwarnings("ignore", message="The given NumPy array is not writable")
+            x = torch.from_numpy(np.ascontiguousarray(frames))
+        if self._buffer is None or self._buffer.shape[0] < x.shape[0] or self._buffer.shape[1:] != x.shape[1:]:
+            self._buffer = torch.empty(x.shape, dtype=torch.float32, device=self.device)
+        out = self._buffer[: x.shape[0]]
+        out.copy_(x.to(self.device, non_blocking=True)).div_(255.0)
+        return out.permute(0, 3, 1, 2)
+
+
 INFERENCE_CHUNK = 128
 """Frames per forward pass when predicting without gradients. On a CPU a chunk of 128 frame stacks keeps
 each buffer (19 MB of floats for 9 channels at 64x64) under glibc's largest heap allocation, so it is

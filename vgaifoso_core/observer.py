@@ -16,7 +16,7 @@ import torch.nn.functional as F
 from .config import ObserverConfig
 from .divergence import check_finite, gradient_norm
 from .losses import observer_loss
-from .networks import INFERENCE_CHUNK, CNNRegressor, forward_in_chunks, frames_to_tensor
+from .networks import INFERENCE_CHUNK, CNNRegressor, FrameInputBuffer, forward_in_chunks
 from .normalization import RunningMeanStd
 
 
@@ -46,6 +46,7 @@ class StateObserver:
         self.optimizer = torch.optim.Adam(self.net.parameters(), lr=cfg.learning_rate)
         self.target_rms = RunningMeanStd((state_dim,))
         self.updates = 0
+        self._input = FrameInputBuffer(self.device)  # one minibatch's floats, reused
 
     def observe_states(self, states: np.ndarray) -> None:
         """Fold new imitator states into the target statistics (done before training on them)."""
@@ -54,7 +55,7 @@ class StateObserver:
     def train_step(self, frames: np.ndarray, states: np.ndarray, generator: torch.Generator | None = None) -> float:
         """One gradient step on a minibatch: frames uint8 [B, H, W, C], true states [B, state_dim]."""
         self.net.train()
-        x = random_shift(frames_to_tensor(frames, self.device), self.cfg.augment_shift, generator)
+        x = random_shift(self._input(frames), self.cfg.augment_shift, generator)
         target = torch.as_tensor(self.target_rms.normalize(states), dtype=torch.float32, device=self.device)
         loss = observer_loss(self.net(x), target)
         check_finite("state observer loss", loss)
@@ -69,7 +70,7 @@ class StateObserver:
     def predict(self, frames: np.ndarray, chunk: int = INFERENCE_CHUNK) -> np.ndarray:
         """Predicted states (in the env's units) for frames uint8 [B, H, W, C]; the network is not changed."""
         self.net.eval()
-        z = forward_in_chunks(lambda f: self.net(frames_to_tensor(f, self.device)), frames, chunk,
+        z = forward_in_chunks(lambda f: self.net(self._input(f)), frames, chunk,
                               empty_shape=(0, self.target_rms.mean.shape[0]))
         return self.target_rms.denormalize(z)
 

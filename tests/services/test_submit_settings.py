@@ -155,7 +155,7 @@ def test_driver_forwards_only_what_the_job_does_not_set(monkeypatch):
     monkeypatch.setenv("RAY_JOB_CONFIG_JSON_ENV_VAR", json.dumps(job))
     forwarded = driver_runtime_env()["env_vars"]
     assert "MUJOCO_GL" not in forwarded and forwarded["VGAIFOSO_CACHE"] == "/c"
-    assert forwarded["MALLOC_MMAP_THRESHOLD_"] == str(256 << 20)  # the actors' allocator setting, the job sets none
+    assert forwarded["MALLOC_MMAP_THRESHOLD_"] == str(32 << 20)  # the actors' allocator setting, the job sets none
     job["runtime_env"]["env_vars"]["MALLOC_MMAP_THRESHOLD_"] = "131072"
     monkeypatch.setenv("RAY_JOB_CONFIG_JSON_ENV_VAR", json.dumps(job))
     assert "MALLOC_MMAP_THRESHOLD_" not in driver_runtime_env()["env_vars"]  # the job's own value stands
