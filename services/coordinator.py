@@ -28,8 +28,10 @@ import torch
 
 from vgaifoso_core.config import TrainConfig
 from vgaifoso_core.demos import DemoVideo, ExpertStates
+from vgaifoso_core.envs import PairedEnv
 from vgaifoso_core.imitation import ABSORBING_REWARD_KEY, OBSERVER_ALGOS
 from vgaifoso_core.ppo import Policy, PPOBatch
+from vgaifoso_core.replay import iteration_capacity, observer_fifo_capacity
 from vgaifoso_core.seeding import RoleSeeds
 from vgaifoso_core.trainer import rollout_metrics
 
@@ -110,8 +112,9 @@ class RayEngine:
         self.run_id = runtime.run_id or uuid.uuid4().hex[:12]
         worker_cfg = replace(cfg, env=replace(cfg.env, num_envs=runtime.envs_per_worker))
         self.cfg = replace(cfg, env=replace(cfg.env, num_envs=runtime.workers * runtime.envs_per_worker))
-        # Capacity: the observer's FIFO, and always two iterations of every worker's records.
-        capacity = max(cfg.observer.fifo_capacity, 2 * self.cfg.batch_steps + 2 * self.cfg.env.num_envs)
+        # Capacity: the observer's FIFO, and always two iterations of every worker's records (under the
+        # overlapped schedule the next iteration's records arrive before the learners read this one's).
+        capacity = max(observer_fifo_capacity(self.cfg), iteration_capacity(self.cfg))
         self._replay_actor = None
         if runtime.replay is None and cfg.is_visual:
             self._replay_actor = ReplayActor.remote(capacity, self.run_id)
@@ -122,8 +125,10 @@ class RayEngine:
         self.workers = [RolloutWorkerActor.options(num_cpus=cpus).remote(i, worker_cfg, self.store, self.run_id,
                                                                           seeds.worker(i))
                         for i in range(runtime.workers)]
-        self.state_dim, self.action_dim = ray.get(self.workers[0].spaces.remote())
-        self.worker_pids = ray.get([w.pid.remote() for w in self.workers])
+        # The spaces from an env of the driver's own (no renderer), so that the learners start beside the
+        # workers instead of after them: every actor imports torch and MuJoCo as it starts.
+        with PairedEnv(cfg.env, seed=cfg.seed, render=False) as probe:
+            self.state_dim, self.action_dim = probe.state_dim, probe.action_dim
         gpus = gpus_per_learner(resources.get("GPU", 0), 3 if cfg.algo in OBSERVER_ALGOS else 2)
         self.policy_learner = PolicyLearnerActor.options(num_gpus=gpus).remote(
             self.cfg, self.state_dim, self.action_dim, self.cfg.env.num_envs, seeds.policy)
@@ -135,6 +140,9 @@ class RayEngine:
         self.reward_learner = RewardLearnerActor.options(num_gpus=gpus).remote(
             self.cfg, self.state_dim, demo, expert_states, self.store, seeds.reward, self.observer_learner)
         self.weights = ray.get(self.policy_learner.weights.remote())
+        self.worker_pids = ray.get([w.pid.remote() for w in self.workers])
+        spaces = ray.get(self.workers[0].spaces.remote())
+        assert spaces == (self.state_dim, self.action_dim), f"workers' env spaces {spaces} are not the driver's"
         self.acting = Policy(self.state_dim, self.action_dim, cfg.ppo)
         self.acting.load_weights(self.weights)
         self.total_steps = 0

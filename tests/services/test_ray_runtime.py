@@ -92,10 +92,10 @@ def test_overlapped_schedule_collects_the_next_batch_while_the_learners_learn(ip
     assert [r["env_steps"] for r in rows] == [256, 512, 768]  # steps count when learned from, not when collected
     assert t.engine._next is None  # the last iteration of the run sends no collection off
     assert all(np.isfinite(r["observer_loss"]) and np.isfinite(r["ppo_policy_loss"]) for r in rows)
+    t.engine.close()  # its workers hold the cluster's CPUs
     # the strict schedule on the same seed: PPO always starts from the policy that acted
     strict = trainer("vgaifo-so", ip_demos, tmp_path / "strict")
     assert [strict._iteration()["policy_lag"] for _ in range(2)] == [0, 0]
-    t.engine.close()
     strict.engine.close()
 
 
