@@ -205,7 +205,8 @@ def main(argv: list[str] | None = None) -> int:
                    "render_over_gymnasium_hopper": ours / theirs})
 
     if args.json:
-        print(json.dumps({k: v for k, v in result.items() if v is None or np.isfinite(v) or isinstance(v, str)}))
+        finite = lambda v: v if isinstance(v, str) or v is None or np.isfinite(v) else None  # noqa: E731  (no NaN in JSON)
+        print(json.dumps({k: finite(v) for k, v in result.items()}))
         return 0
     fmt = lambda v: "-" if v is None else f"{v:.2f}"  # noqa: E731
     print(f"{cfg.env.id}, {cfg.batch_steps} steps per iteration, learners on {threads} thread(s), "
