@@ -3,14 +3,14 @@
 Measures, on the same config (configs/main.toml's, or --config), one after the other:
 - the bare cost of each phase: the step+render loop of one env, the observer's CNN training step at
   the configured batch and its inference, a discriminator update and a PPO update, on arrays made up
-  front (no replay, no store, no Ray), with the learners' thread count;
+  front (no replay, no store, no Ray), with the learners' thread count, right before each engine;
 - the serial engine's iterations and the Ray engine's (2 workers x 2 envs), with each engine's start;
 - VGAIfO-SO's env steps/s against GAIfO's on Hopper-v5 (the same engine, runtime and iterations);
 - FastRenderer against Gymnasium's renderer on Hopper-v5 (`render_bench`).
 Each pipeline phase is printed as its rate over the bare rate (1.0: no overhead), and the engines'
 end-to-end env steps/s as a ratio. These machines are noisy: compare the ratios of one run.
 
-    python benchmarks/pipeline_bench.py                     # about 5 minutes on 2 cores
+    python benchmarks/pipeline_bench.py                     # about 6 minutes on 2 cores
     python benchmarks/pipeline_bench.py --iterations 2 --json
     python benchmarks/pipeline_bench.py --schedule overlap  # the Ray engine's overlapped schedule
 """
@@ -157,16 +157,19 @@ def main(argv: list[str] | None = None) -> int:
     with PairedEnv(cfg.env, seed=0) as env:
         state_dim, action_dim = env.state_dim, env.action_dim
     threads = learner_threads(cfg.learner_threads, overlapped=False)
-    log(f"bare phases ({cfg.env.id}, learners on {threads} thread(s)) ...")
-    bare = bare_costs(cfg, state_dim, action_dim, threads)
-    log("serial engine ...")
+    # Each engine's phases against bare costs measured right before it: this machine's speed drifts over
+    # minutes, and a ratio to a bare cost of another minute says more about the drift than the pipeline.
+    log(f"bare phases ({cfg.env.id}, learners on {threads} thread(s)), then the serial engine ...")
+    bare_before = {"serial": bare_costs(cfg, state_dim, action_dim, threads)}
     serial = engine_run(cfg, args.iterations, None)
-    log(f"Ray engine, 2 workers x 2 envs, schedule {ray_cfg.schedule} ...")
+    log(f"bare phases again, then the Ray engine, 2 workers x 2 envs, schedule {ray_cfg.schedule} ...")
+    bare_before["ray"] = bare_costs(cfg, state_dim, action_dim, threads)
     on_ray = engine_run(ray_cfg, args.iterations, 2)
+    bare = {k: (bare_before["serial"][k] + bare_before["ray"][k]) / 2 for k in bare_before["ray"]}
 
     result: dict[str, float | str | None] = {"env": cfg.env.id, "schedule": ray_cfg.schedule, "learner_threads": threads}
     for name, run in (("serial", serial), ("ray", on_ray)):
-        ph = run["phases"]
+        ph, near = run["phases"], bare_before[name]
         obs_train = _per_s(ph, None, cfg.observer.epochs * cfg.observer.minibatches_per_epoch * cfg.observer.batch_size,
                            "time_observer_train_s")
         obs_infer = _per_s(ph, "observer_inference_frames", None, "time_observer_inference_s")
@@ -174,11 +177,12 @@ def main(argv: list[str] | None = None) -> int:
             f"{name}_steps_per_s": run["steps_per_s"], f"{name}_iteration_s": run["iteration_s"],
             f"{name}_start_s": run["start_s"],
             f"{name}_rollout_steps_per_s": _per_s(ph, None, cfg.batch_steps, "time_rollout_s"),
-            f"{name}_observer_train_over_bare": obs_train / bare["observer_train"] if obs_train else None,
-            f"{name}_observer_infer_over_bare": obs_infer / bare["observer_infer"] if obs_infer else None,
-            f"{name}_discriminator_over_bare": (1 / ph["time_discriminator_s"]) / bare["discriminator"]
+            f"{name}_observer_train_over_bare": obs_train / near["observer_train"] if obs_train else None,
+            f"{name}_observer_infer_over_bare": obs_infer / near["observer_infer"] if obs_infer else None,
+            f"{name}_discriminator_over_bare": (1 / ph["time_discriminator_s"]) / near["discriminator"]
             if ph.get("time_discriminator_s") else None,
-            f"{name}_ppo_over_bare": (1 / ph["time_ppo_s"]) / bare["ppo"] if ph.get("time_ppo_s") else None,
+            f"{name}_ppo_over_bare": (1 / ph["time_ppo_s"]) / near["ppo"] if ph.get("time_ppo_s") else None,
+            **{f"{name}_bare_{k}": v for k, v in near.items()},
             **{f"{name}_time_{k[5:]}": v for k, v in ph.items() if k.startswith("time_")},
         })
     workers_cores = 2  # the Ray run's workers step on one core each
@@ -187,7 +191,7 @@ def main(argv: list[str] | None = None) -> int:
         "ray_over_serial": on_ray["steps_per_s"] / serial["steps_per_s"],
         "observer_train_over_bare": result["ray_observer_train_over_bare"],
         "observer_infer_over_bare": result["ray_observer_infer_over_bare"],
-        "rollout_over_bare": (result["ray_rollout_steps_per_s"] or 0) / (workers_cores * bare["step_render"]),
+        "rollout_over_bare": (result["ray_rollout_steps_per_s"] or 0) / (workers_cores * bare_before["ray"]["step_render"]),
         "ray_start_over_serial_s": on_ray["start_s"] - serial["start_s"],
     })
     if not args.skip_hopper:
@@ -211,17 +215,17 @@ def main(argv: list[str] | None = None) -> int:
     fmt = lambda v: "-" if v is None else f"{v:.2f}"  # noqa: E731
     print(f"{cfg.env.id}, {cfg.batch_steps} steps per iteration, learners on {threads} thread(s), "
           f"Ray schedule {ray_cfg.schedule}")
-    print(f"{'phase':24s} {'bare':>10s} {'serial/bare':>12s} {'ray/bare':>10s}")
+    print(f"{'phase':24s} {'bare (mean)':>12s} {'serial/bare':>12s} {'ray/bare':>10s}   (each engine against the bare run just before it)")
     rows = [("step+render (steps/s)", "step_render", "rollout"), ("observer train (samples/s)", "observer_train", "observer_train"),
             ("observer infer (frames/s)", "observer_infer", "observer_infer"), ("discriminator (updates/s)", "discriminator", "discriminator"),
             ("PPO (updates/s)", "ppo", "ppo")]
     for label, bare_key, key in rows:
         if key == "rollout":  # serial steps all envs on one core, Ray on two
-            s_ratio = (result["serial_rollout_steps_per_s"] or 0) / bare[bare_key]
+            s_ratio = (result["serial_rollout_steps_per_s"] or 0) / bare_before["serial"][bare_key]
             r_ratio = result["rollout_over_bare"]
         else:
             s_ratio, r_ratio = result[f"serial_{key}_over_bare"], result[f"ray_{key}_over_bare"]
-        print(f"{label:26s} {bare[bare_key]:8.1f} {fmt(s_ratio):>12s} {fmt(r_ratio):>10s}")
+        print(f"{label:26s} {bare[bare_key]:10.1f} {fmt(s_ratio):>12s} {fmt(r_ratio):>10s}")
     print(f"end to end: serial {serial['steps_per_s']:.0f} env steps/s ({serial['iteration_s']:.2f} s/iteration), "
           f"Ray {on_ray['steps_per_s']:.0f} ({on_ray['iteration_s']:.2f} s/iteration): Ray/serial {result['ray_over_serial']:.2f}")
     print(f"engine start: serial {serial['start_s']:.1f} s, Ray {on_ray['start_s']:.1f} s "
