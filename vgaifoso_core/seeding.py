@@ -35,8 +35,9 @@ class RoleSeeds:
 
 
 def seed_everything(seed: int, torch_threads: int = 1) -> None:
-    """Seed Python, numpy and torch; one torch thread per process by default, since on small CPUs
-    parallelism across processes beats threads inside one (DESIGN.md section 3)."""
+    """Seed Python, numpy and torch, and set the process's torch threads: one by default, since the small
+    MLPs (acting, D, PPO) only lose by a second thread; the observer's CNN takes more where cores are idle
+    (`learner_threads`, applied around its work with `torch_threads`)."""
     random.seed(seed)
     np.random.seed(seed % 2**32)
     torch.manual_seed(seed)
