@@ -123,7 +123,8 @@ class Fleet:
     def __init__(self, cfg: TrainConfig, workers: int, seed: int, niceness: int | None):
         import ray
 
-        from services.actors import ReplayActor, RolloutWorkerActor, StoreSpec, runtime_env
+        from services.actors import RolloutWorkerActor, runtime_env
+        from services.replay.actor import ReplayActor, StoreSpec
 
         self.ray = ray
         system = {} if niceness is None else {"worker_niceness": niceness}

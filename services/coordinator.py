@@ -35,8 +35,8 @@ from vgaifoso_core.replay import iteration_capacity, observer_fifo_capacity
 from vgaifoso_core.seeding import RoleSeeds
 from vgaifoso_core.trainer import rollout_metrics
 
-from .actors import (ObserverLearnerActor, PolicyLearnerActor, ReplayActor, RewardLearnerActor, RolloutWorkerActor,
-                     StoreSpec, runtime_env)
+from .actors import ObserverLearnerActor, PolicyLearnerActor, RewardLearnerActor, RolloutWorkerActor, runtime_env
+from .replay.actor import ReplayActor, StoreSpec
 from .learners import TransitionBatch
 from .rollout_worker import WorkerBatch
 

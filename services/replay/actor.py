@@ -1,0 +1,123 @@
+"""The embedded replay store in a Ray actor of its own, and how every process reaches the run's store.
+
+Kept apart from the learner actors (services/actors.py) so that the store's process imports neither
+torch nor MuJoCo: one process fewer to load them while a run starts.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import ray
+
+from .embedded import EmbeddedStore
+from .store import ReplayStore, open_store
+
+
+@ray.remote(num_cpus=0)
+class ReplayActor:
+    """The embedded store, in one actor, so workers and learners in other processes share it."""
+
+    def __init__(self, capacity: int, run_id: str):
+        self.store = EmbeddedStore(capacity, run_id)
+
+    def put(self, records) -> int:
+        return self.store.put(records)
+
+    def size(self) -> int:
+        return self.store.size()
+
+    def bytes_used(self) -> int:
+        return self.store.bytes_used()
+
+    def latest_seq(self, worker_id: int) -> int | None:
+        return self.store.latest_seq(worker_id)
+
+    def rejected(self) -> int:
+        return self.store.rejected_count
+
+    def get_stacks(self, keys, stack: int):
+        return self.store.get_stacks(keys, stack)
+
+    def sample(self, method: str, n: int, uniforms: np.ndarray, *args: Any) -> Any:
+        """Sampling from uniforms the caller drew: a generator sent over would be a copy whose draws
+        the caller never sees (every call would repeat the same sample), and with the caller's own
+        draws a sample here is the one an in-process store would give."""
+        if method not in ("sample_keys", "sample_stacks"):
+            raise ValueError(f"not a sampling method of the store: {method!r}")
+        return getattr(self.store, method)(n, *args, PredrawnUniforms(uniforms))
+
+
+class PredrawnUniforms:
+    """Stands in for the caller's generator inside the store actor: `random(n)` first returns the n
+    uniforms the caller drew; any further draw (a redraw) comes from a generator seeded by those
+    uniforms' bits, so the caller's generator advances exactly as with an in-process store."""
+
+    def __init__(self, uniforms: np.ndarray):
+        self._first: np.ndarray | None = np.asarray(uniforms, dtype=np.float64)
+        self._rest = np.random.default_rng(self._first.view(np.uint64))
+
+    def random(self, size: int | None = None):
+        first, self._first = self._first, None
+        if first is not None and size == len(first):
+            return first
+        return self._rest.random(size)
+
+
+class RemoteStore:
+    """The `ReplayStore` methods the roles use, forwarded to a `ReplayActor`."""
+
+    def __init__(self, handle: Any):
+        self._handle = handle
+
+    def put(self, records) -> int:
+        return ray.get(self._handle.put.remote(list(records)))
+
+    def size(self) -> int:
+        return ray.get(self._handle.size.remote())
+
+    def __len__(self) -> int:
+        return self.size()
+
+    def bytes_used(self) -> int:
+        return ray.get(self._handle.bytes_used.remote())
+
+    def latest_seq(self, worker_id: int) -> int | None:
+        return ray.get(self._handle.latest_seq.remote(worker_id))
+
+    @property
+    def rejected_count(self) -> int:
+        return ray.get(self._handle.rejected.remote())
+
+    def _sample(self, method: str, n: int, rng: np.random.Generator, *args: Any) -> Any:
+        uniforms = rng.random(n)  # what an in-process store draws (`uniform_ranks`), and nothing more
+        return ray.get(self._handle.sample.remote(method, n, uniforms, *args))
+
+    def sample_keys(self, n, rng: np.random.Generator):
+        return self._sample("sample_keys", n, rng)
+
+    def sample_stacks(self, n, stack, rng: np.random.Generator):
+        return self._sample("sample_stacks", n, rng, stack)
+
+    def get_stacks(self, keys, stack):
+        return ray.get(self._handle.get_stacks.remote(list(keys), stack))
+
+    def close(self) -> None:
+        pass
+
+
+@dataclass(frozen=True)
+class StoreSpec:
+    """How a process reaches the run's replay store: a Redis URL, or the handle of the ReplayActor."""
+
+    url: str | None
+    run_id: str
+    capacity: int
+    actor: Any = None
+
+    def open(self) -> ReplayStore | RemoteStore:
+        if self.url is None:
+            return RemoteStore(self.actor)
+        return open_store(self.url, self.run_id, self.capacity)
