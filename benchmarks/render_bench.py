@@ -27,7 +27,7 @@ from vgaifoso_core.envs import PairedEnv
 from vgaifoso_core.rendering import FastRenderer, camera_preset, merge_camera
 
 TARGET_SPEEDUP = 10.0
-"""What the fast scene should buy over Gymnasium's default on CPU (DESIGN.md section 3)."""
+"""What the fast scene should buy over Gymnasium's default on CPU (docs/background.md)."""
 
 
 def ours_fps(env_id: str, frames: int, size: int, seed: int) -> float:

@@ -28,7 +28,7 @@ ARG RAY_VERSION=2.61.0
 # Not 1000: Ubuntu 24.04 bases already have a user (ubuntu) with that uid.
 ARG USER_UID=10001
 
-# EGL through Mesa (llvmpipe on CPU): the renderer's only system dependency (DESIGN.md section 3).
+# EGL through Mesa (llvmpipe on CPU): the renderer's only system dependency (docs/background.md).
 # These are the Makefile's APT_PACKAGES for rendering; both Debian and Ubuntu bases carry them.
 # wget: KubeRay's default liveness and readiness probes run it inside the Ray containers.
 RUN apt-get update \

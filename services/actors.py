@@ -24,7 +24,7 @@ from .learners import ObserverLearner, PolicyLearner, RewardLearner
 from .replay.actor import StoreSpec
 from .rollout_worker import RolloutWorker
 
-# What every Ray process must see before it imports MuJoCo (DESIGN.md section 3).
+# What every Ray process must see before it imports MuJoCo (docs/background.md, headless rendering).
 FORWARDED_ENV = ("MUJOCO_GL", "PYOPENGL_PLATFORM", "VGAIFOSO_CACHE", "VGAIFOSO_EXPERTS")
 
 

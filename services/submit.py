@@ -53,7 +53,7 @@ run folders and caches are large, `.env` holds the deployment's secrets. Ray als
 .gitignore, but a container image's copy of the repository may have none."""
 
 RENDER_ENV_DEFAULTS = {"MUJOCO_GL": "egl", "PYOPENGL_PLATFORM": "egl"}
-"""Headless rendering in the job's processes, unless the submitter sets otherwise (DESIGN.md section 3)."""
+"""Headless rendering in the job's processes, unless the submitter sets otherwise (docs/background.md)."""
 
 TERMINAL_STATES = ("SUCCEEDED", "FAILED", "STOPPED")
 

@@ -1,6 +1,6 @@
 """FastRenderer and camera presets: frames that are real, and right when several renderers coexist.
 
-The failures these guard against are silent (DESIGN.md section 3): a frame drawn with another
+The failures these guard against are silent (docs/background.md): a frame drawn with another
 env's GL context, or all-black frames after a renderer was collected. So the tests compare frames
 of the same state across orders of rendering, across renderers and against a fresh process.
 """

@@ -16,7 +16,7 @@ from pathlib import Path
 from typing import Any
 
 ALGORITHMS = ("vgaifo-so", "gaifo", "vgaifo", "tcn", "control-constant", "control-untrained-d")
-"""Imitation algorithms; the two `control-*` ones expose survival bias (DESIGN.md section 4)."""
+"""Imitation algorithms; the two `control-*` ones expose survival bias (docs/background.md)."""
 
 VISUAL_ALGORITHMS = ("vgaifo-so", "vgaifo", "tcn", "control-untrained-d")
 """Algorithms that need rendered frames from the imitator's rollouts."""

@@ -34,7 +34,7 @@ class IgnoreTermination(gym.Wrapper):
     """Reports `terminated=False` always, so an episode runs until the time limit truncates it.
 
     A task that ends when the robot falls rewards any always-positive reward for survival alone
-    (DESIGN.md section 4); a fixed horizon removes that shortcut while imitating. The env's own
+    (docs/background.md); a fixed horizon removes that shortcut while imitating. The env's own
     verdict stays visible in `info[TERMINATION_IGNORED_KEY]`.
     """
 

@@ -2,7 +2,7 @@
 and TCN, and the state-transition discriminator.
 
 Frames enter the CNNs as uint8 [B, H, W, C] (C = 3 * frames) and are viewed as NCHW with channels-last
-memory, which made the CNN about 4x faster to train on our CPUs (DESIGN.md section 3).
+memory, which made the CNN about 4x faster to train on our CPUs (docs/background.md).
 """
 
 from __future__ import annotations

@@ -1,8 +1,8 @@
 """The paper's reference numbers, for the report to put beside ours.
 
-Source: DESIGN.md section 4 ("Reference numbers"), copied from there: the authors' poster of
-Karnan et al. 2022, read off its plots (the bar plot of Fig. 3 at 10 demonstration trajectories and
-the learning curves of Fig. 4 at 2M env steps). The poster's envs were `-v2`; ours are `-v5`, so the
+Source: the authors' poster of Karnan et al. 2022 (the table in docs/background.md), read off its
+plots (the bar plot of Fig. 3 at 10 demonstration trajectories and the learning curves of Fig. 4 at
+2M env steps). The poster's envs were `-v2`; ours are `-v5`, so the
 numbers are a guide to the shape of the result, not a target to match digit by digit.
 """
 
@@ -45,11 +45,8 @@ def _ret(value: float) -> PaperNumber:
     return PaperNumber(value, "average_return", approximate=True)
 
 
-# DESIGN.md section 4: "Normalized return of VGAIfO-SO / GAIfO / VGAIfO at 10 demonstrations:
-# InvertedDoublePendulum 0.99 / 0.96 / 0.27; Hopper 0.96 / 1.01 / 0.81; Walker2d 0.54 / 0.98 / 0.13;
-# Swimmer 0.71 / 0.97 / 0.33; TCN about 0 everywhere (Swimmer about 0.2). HalfCheetah at 2M steps,
-# average return: GAIfO about 4050, VGAIfO-SO about 2400, VGAIfO about -850. InvertedPendulum: all
-# near the expert." Keyed by the env's name without its version suffix, then by algorithm.
+# The poster at 10 demonstrations (table in docs/background.md): normalized returns, and average
+# returns on HalfCheetah at 2M steps; InvertedPendulum: all near the expert. Keyed by the env's name without its version suffix, then by algorithm.
 PAPER_RESULTS: dict[str, dict[str, PaperNumber]] = {
     "InvertedPendulum": {"vgaifo-so": _n(1.0, True), "gaifo": _n(1.0, True), "vgaifo": _n(1.0, True)},
     "InvertedDoublePendulum": {"vgaifo-so": _n(0.99), "gaifo": _n(0.96), "vgaifo": _n(0.27), "tcn": _n(0.0, True)},
@@ -59,7 +56,7 @@ PAPER_RESULTS: dict[str, dict[str, PaperNumber]] = {
     "HalfCheetah": {"vgaifo-so": _ret(2400), "gaifo": _ret(4050), "vgaifo": _ret(-850), "tcn": _n(0.0, True)},
 }
 
-# DESIGN.md section 4: "Expert returns on the poster" (-v2 envs).
+# The expert returns on the poster (-v2 envs).
 PAPER_EXPERT_RETURNS: dict[str, float] = {
     "InvertedDoublePendulum": 8908.0, "Hopper": 3565.0, "Walker2d": 5585.0, "Swimmer": 126.0,
 }

@@ -1,6 +1,6 @@
 """Fast offscreen frames of a MuJoCo model, and the camera each env is filmed from.
 
-Rendering is the platform's bottleneck on CPU (DESIGN.md section 3): the default scene spends its
+Rendering is the platform's bottleneck on CPU (docs/background.md): the default scene spends its
 time on a large shadow map, a reflective floor and multisampling, not on pixels. `FastRenderer`
 turns those off (about 20x faster than Gymnasium's rendering for Hopper at 64x64) and keeps its
 GL state to itself. It is built from the same parts as `mujoco.Renderer` (a GL context, an
@@ -66,7 +66,7 @@ class _Preset:
 # Side views (azimuth 90: the camera on -y, +x to the right) of the planar robots; distances fill
 # about 2/3 of a 64x64 frame with the body (vertical field of view 45 degrees).
 _PRESETS: dict[str, _Preset] = {
-    # DESIGN.md section 3: the pole is about 15 px long at 64x64; the cart's rail stays in view.
+    # The pole is about 15 px long at 64x64; the cart's rail stays in view (docs/background.md).
     "InvertedPendulum": _Preset("free", distance=2.0, azimuth=90.0, elevation=-45.0, lookat=(0.0, 0.0, 0.0)),
     # Free too: the cart position is part of the state, a tracking camera would hide it.
     "InvertedDoublePendulum": _Preset("free", distance=3.0, azimuth=90.0, elevation=-20.0, lookat=(0.0, 0.0, 0.5)),

@@ -35,7 +35,7 @@ from .stats import Curve, Interval, aggregate_curves, first_reaching, iqm, t_int
 from .sweep_spec import CONFIG_FILE, METRICS_FILE, SUMMARY_FILE, flatten
 
 CONTROLS = ("control-constant", "control-untrained-d")
-"""The survival-bias controls (DESIGN.md section 4): they score by staying alive, not by imitating."""
+"""The survival-bias controls (docs/background.md): they score by staying alive, not by imitating."""
 
 CURVES_FILE = "learning_curves.png"
 VARIANT_CURVES_FILE = "learning_curves_variants.png"
@@ -408,8 +408,8 @@ def results_markdown(rows: Sequence[TableRow], notes: Sequence[str], figures: di
         "Normalized return: 0 = uniform random actions, 1 = the demonstrations' mean return (true env reward, "
         "deterministic policy). *Final* is each run's last evaluation; mean with a 95% Student-t interval and the "
         f"IQM (interquartile mean) over runs; n = runs (seeds). *Last {LAST_EVALS}*: each run's mean over its last "
-        f"{LAST_EVALS} evaluations, averaged over the runs that did not stop early at a target. *Paper*: the authors' poster as copied in DESIGN.md "
-        f"section 4 (`-v2` envs, {PAPER_ENV_STEPS / 1e6:g}M env steps, {PAPER_NUM_DEMOS} demos, read off plots), so only "
+        f"{LAST_EVALS} evaluations, averaged over the runs that did not stop early at a target. *Paper*: the authors' poster (docs/background.md, "
+        f"`vgaifoso_core/paper_numbers.py`; `-v2` envs, {PAPER_ENV_STEPS / 1e6:g}M env steps, {PAPER_NUM_DEMOS} demos, read off plots), so only "
         f"rows with {PAPER_NUM_DEMOS} demos have one. *Steps to {target:g}*: mean env steps to the first evaluation at "
         f"or above {target:g}, over the runs that reached it (reached/runs).",
         "",

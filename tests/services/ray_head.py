@@ -1,7 +1,7 @@
 """A private Ray head for tests: `ray start --head --block`, its dashboard (the job API) on
 loopback, every port it opens free-picked (Ray itself binds its GCS and raylet on all interfaces).
 
-`ray stop` would stop every Ray process on the machine (DESIGN.md section 3), so the head runs in a
+`ray stop` would stop every Ray process on the machine (docs/background.md), so the head runs in a
 process group of its own (`start_new_session=True`) and is stopped by signalling exactly that group;
 anything of it still alive afterwards is found by its private temp dir in its command line and
 killed by pid. The temp dir is short because Ray's Unix socket paths must stay under ~107 bytes.
