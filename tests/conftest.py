@@ -41,7 +41,8 @@ def tiny_config(algo: str, **changes):
     from vgaifoso_core.config import from_dict
 
     table = {
-        "algo": algo, "seed": 3, "total_steps": 512, "num_demos": 3, "eval_episodes": 1, "checkpoint_every": 1,
+        "algo": algo, "seed": 3, "total_steps": 512, "num_demos": 3, "eval_episodes": 1, "final_eval_episodes": 2,
+        "checkpoint_every": 1,
         "env": {"num_envs": 2},
         "ppo": {"rollout_steps": 128, "minibatches": 4, "epochs": 2},
         "observer": {"minibatches_per_epoch": 2, "batch_size": 32, "expert_transitions_per_iteration": 256,

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -11,6 +12,7 @@ from pathlib import Path
 import pytest
 
 from vgaifoso_core.demos import states_path_for
+from vgaifoso_core.evaluation import HELD_OUT_FIRST_SEED
 from vgaifoso_core.run_lock import hold_run_lock
 
 REPO = Path(__file__).resolve().parent.parent
@@ -76,6 +78,29 @@ def test_eval_run_dir_json(small_run):
     for bad in (["--noise-scale", "-1"], ["--sampled", "--noise-scale", "0.5"]):
         proc = vgaifoso("eval", str(run), *bad, check=False)
         assert proc.returncode == 2 and "--noise-scale" in proc.stderr
+
+
+def test_held_out_final_evaluation_is_recorded_and_redone_by_eval(small_run, tmp_path):
+    """The trainer's final evaluation, on seeds no training or periodic evaluation used, is in the summary;
+    `eval --held-out` (for runs made before it was recorded) plays the same episodes and records the same."""
+    run, summary, stderr = small_run
+    final = summary["final_eval"]
+    assert final["episodes"] == 10 and final["first_seed"] == HELD_OUT_FIRST_SEED and "held-out final evaluation" in stderr
+    assert final["normalized_return"] == pytest.approx(
+        (final["mean_return"] - summary["random_return"]) / (summary["demonstrator_return"] - summary["random_return"]))
+    copy = tmp_path / "copy"
+    shutil.copytree(run, copy)
+    written = json.loads((copy / "summary.json").read_text())
+    (copy / "summary.json").write_text(json.dumps({k: v for k, v in written.items() if k != "final_eval"}))
+    out = json.loads(vgaifoso("eval", str(copy), "--held-out", "--json").stdout)
+    assert out["held_out"] and out["mean_return"] == final["mean_return"] and out["episodes"] == 10
+    assert json.loads((copy / "summary.json").read_text()) == written  # recorded as the trainer did
+    for bad, phrase in ((["--seed", "5"], "drop --seed"), (["--sampled"], "drop --seed")):
+        proc = vgaifoso("eval", str(copy), "--held-out", *bad, check=False)
+        assert proc.returncode == 2 and phrase in proc.stderr
+    (copy / "summary.json").unlink()
+    proc = vgaifoso("eval", str(copy), "--held-out", check=False)
+    assert proc.returncode == 2 and "not complete" in proc.stderr and not (copy / "summary.json").exists()
 
 
 def test_train_refuses_to_overwrite_a_run(small_run, ip_demos):

@@ -59,17 +59,24 @@ def metrics(run_dir: Path) -> list[dict]:
             if line.strip() and line.rstrip().endswith("}")]
 
 
+def held_out_final(run_dir: Path) -> dict | None:
+    summary = run_dir / "summary.json"
+    return json.loads(summary.read_text())["final_eval"] if summary.is_file() else None
+
+
 def expected(run_dirs: list[Path], target: float) -> dict:
     """The table's numbers for these runs, worked out here from their metrics files."""
     evals = [[r for r in metrics(d) if "normalized_return" in r] for d in run_dirs]
-    finals = np.array([e[-1]["normalized_return"] for e in evals])
+    held_out = [held_out_final(d) for d in run_dirs]  # None: a run still going, which has no summary yet
+    finals = np.array([h["normalized_return"] if h else e[-1]["normalized_return"] for h, e in zip(held_out, evals)])
     n = len(finals)
     half = T975[n - 1] * finals.std(ddof=1) / math.sqrt(n) if n > 1 else math.nan
     steps = [next((r["env_steps"] for r in e if r["normalized_return"] >= target), None) for e in evals]
     last5 = np.mean([np.mean([r["normalized_return"] for r in e[-5:]]) for e in evals])
     return {"mean": finals.mean(), "low": finals.mean() - half, "high": finals.mean() + half, "n": n, "steps": steps,
             "last5": last5,
-            "return": np.mean([e[-1]["eval_mean_return"] for e in evals]),
+            "return": np.mean([h["mean_return"] if h else e[-1]["eval_mean_return"] for h, e in zip(held_out, evals)]),
+            "not_held_out": sum(h is None for h in held_out),
             "env_steps": np.mean([metrics(d)[-1]["env_steps"] for d in run_dirs])}
 
 
@@ -92,10 +99,12 @@ def test_table_numbers_come_from_the_metrics_files(runs, tmp_path):
         assert row.last_evals == pytest.approx(want["last5"], abs=1e-12) and f"| {want['last5']:.3f} |" in text
         assert row.env_steps == pytest.approx(want["env_steps"])
         assert list(row.steps_to_target) == want["steps"]
+        assert row.not_held_out == want["not_held_out"]
         if want["n"] > 1:
             assert row.final.low == pytest.approx(want["low"], abs=1e-6)
             assert row.final.high == pytest.approx(want["high"], abs=1e-6)
-            assert f"{want['mean']:.3f} [{want['low']:.3f}, {want['high']:.3f}]" in text
+            marker = f" ‡{want['not_held_out']}" if want["not_held_out"] else ""
+            assert f"{want['mean']:.3f} [{want['low']:.3f}, {want['high']:.3f}]{marker} |" in text
             assert row.iqm == pytest.approx(want["mean"])  # fewer than 4 runs: IQM is the mean
         else:
             assert f"{want['mean']:.3f} (n=1, no interval)" in text
@@ -121,16 +130,18 @@ def assert_nontrivial_png(path: Path) -> None:
 
 
 @pytest.mark.slow
-def test_controls_verdict_says_whether_the_task_tests_imitation(runs, tmp_path):
+def test_the_controls_line_says_what_they_score(runs, tmp_path):
     records, _ = find_runs([runs])
+    finals = [held_out_final(runs / f"constant-s{seed}")["normalized_return"] for seed in (3, 4)]
+    half = T975[1] * np.std(finals, ddof=1) / math.sqrt(2)
+    score = f"final {np.mean(finals):.3f} [{np.mean(finals) - half:.3f}, {np.mean(finals) + half:.3f}]"
     rows = [table_row(s, target=-1e9) for s in group_runs(records)]  # every evaluation reaches this target
     text = results_markdown(rows, [], {}, -1e9, [str(runs)])
-    assert "**The controls reach the expert**" in text and "this task does not test imitation" in text
-    assert "control-constant (3 demos) 2/2 runs" in text
+    assert f"Controls (rewards blind to the demonstrations): control-constant (3 demos): {score}, 2/2 runs" in text
     rows = [table_row(s, target=5.0) for s in group_runs(records)]  # none does
     text = results_markdown(rows, [], {}, 5.0, [str(runs)])
-    assert "The controls do not reach the expert (control-constant (3 demos) 0/2 runs reach 5)" in text
-    assert "does not test imitation" not in text
+    assert f"control-constant (3 demos): {score}, 0/2 runs at or above 5 at some evaluation." in text
+    assert "imitation" not in text.split("## InvertedPendulum-v5")[1].split("|")[0]  # numbers, no verdict
 
 
 @pytest.mark.slow
@@ -298,6 +309,11 @@ def test_last_evaluations_mean_by_hand():
     assert RunRecord(Path("r"), tiny_config("gaifo"), ({"iteration": 1, "env_steps": 256},), None).last_mean_normalized(5) is None
     stopped = RunRecord(Path("r"), tiny_config("gaifo"), rows, {"stopped_early": True})  # stopped at its target
     assert stopped.final_normalized == 0.4 and stopped.last_mean_normalized(5) is None
+    held_out = {"stopped_early": True, "final_eval": {"normalized_return": 0.25, "mean_return": 40.0, "episodes": 10}}
+    scored = RunRecord(Path("r"), tiny_config("gaifo"), rows, held_out)  # the held-out evaluation is the final
+    assert (scored.final_normalized, scored.final_return, scored.stopped_early) == (0.25, 40.0, True)
+    row = table_row(Series("E", "gaifo", 10, "", (run, scored)), target=0.95)
+    assert (row.not_held_out, row.stopped) == (1, 1) and row.final.mean == pytest.approx((0.4 + 0.25) / 2)
 
 
 def test_runs_that_differ_only_in_their_step_budget_share_a_row_unless_a_seed_repeats():

@@ -244,15 +244,21 @@ def _train(args: argparse.Namespace, out: Path, new_cfg: TrainConfig | None, eng
 
 
 def cmd_eval(args: argparse.Namespace) -> int:
-    from .evaluation import run_episodes
+    from .evaluation import FINAL_EVAL_KEY, held_out_evaluation, held_out_summary, run_episodes
     from .returns import normalized_return
-    from .trainer import load_run_policy
+    from .trainer import SUMMARY_FILE, load_run_policy
 
     if args.noise_scale < 0:
         raise ValueError(f"--noise-scale {args.noise_scale}: the scale is 0 or more (0: the mean action)")
     if args.sampled and args.noise_scale not in (0.0, 1.0):
         raise ValueError(f"--noise-scale {args.noise_scale} with --sampled (scale 1): give one of them")
     noise_scale = 1.0 if args.sampled else args.noise_scale
+    if args.held_out and (noise_scale > 0 or args.seed is not None):
+        raise ValueError("--held-out evaluates the mean action on the held-out seeds: drop --seed, --sampled and --noise-scale")
+    summary_path = Path(args.run_dir) / SUMMARY_FILE
+    if args.held_out and not summary_path.is_file():
+        raise ValueError(f"--held-out: {args.run_dir} has no {SUMMARY_FILE} (the run is not complete); its final "
+                         "evaluation is recorded when it ends")
     policy, cfg, tree = load_run_policy(Path(args.run_dir))
     act = policy.deterministic_action
     if noise_scale > 0:
@@ -260,11 +266,21 @@ def cmd_eval(args: argparse.Namespace) -> int:
 
         generator = torch.Generator().manual_seed(args.seed)
         act = lambda state: policy.noisy_action(state, noise_scale, generator)  # noqa: E731
-    result = run_episodes(act, cfg.env, args.episodes, seed=args.seed)
+    if args.held_out:
+        result = held_out_evaluation(act, cfg.env, args.episodes)
+        final = held_out_summary(result, tree["random_return"], tree["demonstrator_return"])
+        summary = json.loads(summary_path.read_text())
+        summary[FINAL_EVAL_KEY] = final
+        tmp = summary_path.with_suffix(".tmp")
+        tmp.write_text(json.dumps(summary, indent=2) + "\n")
+        tmp.replace(summary_path)
+        _log(f"recorded as the run's held-out final evaluation in {summary_path}")
+    else:
+        result = run_episodes(act, cfg.env, args.episodes, seed=777 if args.seed is None else args.seed)
     out = {"normalized_return": normalized_return(result.mean_return, tree["random_return"], tree["demonstrator_return"]),
            "mean_return": result.mean_return, "std_return": result.std_return,
            "mean_length": result.mean_length, "env_steps": int(tree["env_steps"]),
-           "algo": cfg.algo, "env": cfg.env.id, "episodes": args.episodes,
+           "algo": cfg.algo, "env": cfg.env.id, "episodes": args.episodes, "held_out": args.held_out,
            "actions": "deterministic" if noise_scale == 0 else "sampled", "noise_scale": noise_scale}
     print(json.dumps(out) if args.json else " ".join(f"{k}={v}" for k, v in out.items()))
     return 0
@@ -337,7 +353,10 @@ def build_parser() -> argparse.ArgumentParser:
     ev = sub.add_parser("eval", help="evaluate a run's latest policy on the true reward")
     ev.add_argument("run_dir")
     ev.add_argument("--episodes", type=int, default=10)
-    ev.add_argument("--seed", type=int, default=777)
+    ev.add_argument("--seed", type=int, help="first episode's seed (default 777)")
+    ev.add_argument("--held-out", action="store_true",
+                    help="the mean action on the held-out seeds no training or periodic evaluation uses, recorded in "
+                         "the run's summary.json as its final evaluation (for runs made before it was recorded)")
     ev.add_argument("--json", action="store_true")
     ev.add_argument("--sampled", action="store_true",
                     help="sample actions from the policy as in training (default: its mean action, as the trainer evaluates)")

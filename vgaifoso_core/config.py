@@ -270,6 +270,9 @@ class TrainConfig:
     eval_every: int = 1
     # Episodes per evaluation.
     eval_episodes: int = 5
+    # Episodes of the held-out final evaluation after the last iteration (seeds no training or periodic
+    # evaluation uses): the run's reported score, in summary.json.
+    final_eval_episodes: int = 10
     # Write a checkpoint every this many iterations (and always at the end).
     checkpoint_every: int = 5
     # Stop once an evaluation reaches this normalized return (0 disables). Uses evaluation only.
@@ -331,6 +334,7 @@ def validate(cfg: TrainConfig) -> None:
         (cfg.num_demos > 0, "num_demos", "must be positive"),
         (cfg.eval_every > 0, "eval_every", "must be positive"),
         (cfg.eval_episodes > 0, "eval_episodes", "must be positive"),
+        (cfg.final_eval_episodes > 0, "final_eval_episodes", "must be positive"),
         (cfg.checkpoint_every > 0, "checkpoint_every", "must be positive"),
         (cfg.max_consecutive_skipped_updates > 0, "max_consecutive_skipped_updates", "must be positive"),
         (cfg.device in ("auto", "cpu", "cuda"), "device", "must be auto, cpu or cuda"),

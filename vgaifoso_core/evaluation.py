@@ -46,6 +46,28 @@ def run_episodes(act: ActFn, env_cfg: EnvConfig, episodes: int, seed: int) -> Ev
     return EvalResult(tuple(e.total_return for e in played), tuple(e.length for e in played))
 
 
+HELD_OUT_FIRST_SEED = 1_000_000_000
+"""Episode seeds of a run's held-out final evaluation: HELD_OUT_FIRST_SEED, +1, ... Training envs take the
+run's seed plus small offsets and the periodic evaluations 100_000 + iteration + episode, so no training
+or periodic-evaluation episode starts where a held-out one does; every run meets the same held-out starts."""
+
+FINAL_EVAL_KEY = "final_eval"  # summary.json: the held-out final evaluation (`held_out_summary`)
+
+
+def held_out_evaluation(act: ActFn, env_cfg: EnvConfig, episodes: int) -> EvalResult:
+    """The run's reported score: `episodes` episodes on seeds no training or periodic evaluation used.
+    Periodic evaluations steer stopping (and a run stopped at a target reports a maximum by construction);
+    this one steers nothing, so it is the number a table may show."""
+    return run_episodes(act, env_cfg, episodes, HELD_OUT_FIRST_SEED)
+
+
+def held_out_summary(result: EvalResult, random_ret: float, demonstrator_return: float) -> dict[str, float | int]:
+    """The `final_eval` block of summary.json."""
+    return {"episodes": len(result.returns), "first_seed": HELD_OUT_FIRST_SEED, "mean_return": result.mean_return,
+            "std_return": result.std_return, "mean_length": result.mean_length,
+            "normalized_return": normalized_return(result.mean_return, random_ret, demonstrator_return)}
+
+
 RANDOM_RETURNS_FILE = "random_returns.json"  # in the cache: {random_return_key: mean return}
 
 

@@ -11,8 +11,10 @@
   beside the paper's number, whether the survival-bias controls already reach the expert, and the env
   steps to first reach the target (0.95).
 
-A run's "final" value is its last evaluation in metrics.jsonl (for a complete run that is the one in
-summary.json). Runs of one (env, algo, demo count) whose configs differ beyond the seed and the
+A run's "final" value is its held-out final evaluation (summary.json's `final_eval`: episodes on seeds
+that neither training nor the periodic evaluations use, `evaluation.held_out_evaluation`); a run that has
+none (still running, or made before it was recorded) falls back on its last periodic evaluation, and the
+table marks it. A run stopped at a target is marked as such: its steps are no budget it ran. Runs of one (env, algo, demo count) whose configs differ beyond the seed and the
 evaluation/checkpoint/stop settings are kept apart as variants, labelled by the keys that differ.
 """
 
@@ -29,6 +31,7 @@ import numpy as np
 
 from . import config as config_mod
 from .config import ALGORITHMS, ConfigError, TrainConfig
+from .evaluation import FINAL_EVAL_KEY
 from .paper_numbers import PAPER_ENV_STEPS, PAPER_NUM_DEMOS, paper_number
 from .run_archive import ARCHIVE_DIR, check_nothing_dropped, dedupe_runs, write_archive
 from .stats import Curve, Interval, aggregate_curves, first_reaching, iqm, t_interval
@@ -46,8 +49,8 @@ LAST_EVALS = 5  # the table's steadier score: each run's mean over its last 5 ev
 
 # Keys that do not make two runs different experiments: the seed, and how often a run is looked at,
 # saved and stopped (a run stopped at the target still says what it reached, and when).
-VARIANT_IGNORED_KEYS = ("seed", "eval_every", "eval_episodes", "checkpoint_every", "stop_at_normalized_return",
-                        "device", "torch_threads", "expert_algo")
+VARIANT_IGNORED_KEYS = ("seed", "eval_every", "eval_episodes", "final_eval_episodes", "checkpoint_every",
+                        "stop_at_normalized_return", "device", "torch_threads", "expert_algo")
 VARIANT_IGNORED_PREFIXES = ("sac.",)
 # A run's step budget. Runs that differ only in it are one experiment: some stopped early at the target,
 # some were trained on with `--resume --total-steps`. They share a row unless a seed would be there twice.
@@ -94,7 +97,20 @@ class RunRecord:
         return [r for r in self.rows if "normalized_return" in r]
 
     @property
+    def held_out(self) -> dict | None:
+        """The held-out final evaluation, where the run recorded one (summary.json's `final_eval`)."""
+        return (self.summary or {}).get(FINAL_EVAL_KEY)
+
+    @property
+    def stopped_early(self) -> bool:
+        """Whether the run ended at a target before its budget (`stop_at_normalized_return`)."""
+        return bool((self.summary or {}).get("stopped_early"))
+
+    @property
     def final_normalized(self) -> float | None:
+        """The held-out final evaluation's normalized return; without one, the last periodic evaluation's."""
+        if self.held_out is not None:
+            return float(self.held_out["normalized_return"])
         evals = self.evals
         return float(evals[-1]["normalized_return"]) if evals else None
 
@@ -103,12 +119,14 @@ class RunRecord:
         the final one where a policy's score swings from evaluation to evaluation (Hopper). None for a
         run stopped at its target: its last evaluations are the climb, not where it settled."""
         evals = self.evals[-k:]
-        if not evals or (self.summary or {}).get("stopped_early"):
+        if not evals or self.stopped_early:
             return None
         return float(np.mean([r["normalized_return"] for r in evals]))
 
     @property
     def final_return(self) -> float | None:
+        if self.held_out is not None:
+            return float(self.held_out["mean_return"])
         evals = self.evals
         return float(evals[-1]["eval_mean_return"]) if evals and "eval_mean_return" in evals[-1] else None
 
@@ -305,6 +323,9 @@ class TableRow:
     env_steps: float
     wall_time_s: float
     incomplete: int
+    # Runs whose final is their last periodic evaluation, not a held-out one; runs stopped at a target.
+    not_held_out: int = 0
+    stopped: int = 0
 
     @property
     def reached(self) -> list[int]:
@@ -325,38 +346,33 @@ def table_row(s: Series, target: float) -> TableRow:
         env_steps=float(np.mean([r.env_steps for r in s.runs])),
         wall_time_s=float(np.nanmean([r.wall_time_s for r in s.runs])) if s.runs else math.nan,
         incomplete=sum(not r.complete for r in s.runs),
+        not_held_out=sum(r.held_out is None and r.final_normalized is not None for r in s.runs),
+        stopped=sum(r.stopped_early for r in s.runs),
     )
 
 
 @dataclass(frozen=True)
-class ControlVerdict:
-    """Whether an env's controls already reach the expert (then the env does not test imitation)."""
+class ControlScores:
+    """What an env's survival-bias controls score: the bar an imitator's number is read against. A
+    reward that never looks at the demonstrations scores by staying alive wherever an episode can end,
+    so the line states their numbers and leaves the reading to the table."""
 
     env: str
-    # (control label, runs reaching the target, runs) for each control run on this env.
-    controls: tuple[tuple[str, int, int], ...]
-
-    @property
-    def reaches_expert(self) -> bool | None:
-        """True when some control reaches the target in at least half its runs; None without controls."""
-        if not self.controls:
-            return None
-        return any(2 * hit >= n for _, hit, n in self.controls)
+    # (control label, final normalized over runs, runs reaching the target at some evaluation, runs).
+    controls: tuple[tuple[str, Interval | None, int, int], ...]
 
     def sentence(self, target: float) -> str:
         if not self.controls:
-            return ("No control runs on this env: whether it tests imitation is unknown (run control-constant and "
-                    "control-untrained-d beside it).")
-        parts = ", ".join(f"{label} {hit}/{n} runs" for label, hit, n in self.controls)
-        if self.reaches_expert:
-            return (f"**The controls reach the expert** (normalized return >= {target:g} at some evaluation: {parts}): "
-                    f"a reward that never looks at the demonstrations scores here, so **this task does not test imitation**.")
-        return f"The controls do not reach the expert ({parts} reach {target:g}): scores here come from imitation."
+            return ("No control runs on this env: what a reward blind to the demonstrations scores here is unknown "
+                    "(run control-constant and control-untrained-d beside it).")
+        parts = "; ".join(f"{label}: final {fmt_interval(final)}, {hit}/{n} runs at or above {target:g} at some evaluation"
+                          for label, final, hit, n in self.controls)
+        return f"Controls (rewards blind to the demonstrations): {parts}."
 
 
-def control_verdict(rows: Sequence[TableRow], env: str) -> ControlVerdict:
-    return ControlVerdict(env, tuple((f"{r.series.label} ({r.series.num_demos} demos)", len(r.reached), len(r.series.runs))
-                                     for r in rows if r.series.env == env and r.series.is_control))
+def control_scores(rows: Sequence[TableRow], env: str) -> ControlScores:
+    return ControlScores(env, tuple((f"{r.series.label} ({r.series.num_demos} demos)", r.final, len(r.reached),
+                                     len(r.series.runs)) for r in rows if r.series.env == env and r.series.is_control))
 
 
 def _fmt(v: float | None, digits: int = 3) -> str:
@@ -388,6 +404,17 @@ def fmt_steps(row: TableRow) -> str:
     return f"{np.mean(reached):,.0f} ({len(reached)}/{n})"
 
 
+def fmt_final(row: TableRow) -> str:
+    """The final column: ‡ where some run's final is its last periodic evaluation, not a held-out one."""
+    return fmt_interval(row.final) + (f" ‡{row.not_held_out}" if row.not_held_out else "")
+
+
+def fmt_env_steps(row: TableRow) -> str:
+    """Mean env steps, and how many runs stopped at a target (their steps are no budget they ran)."""
+    text = f"{row.env_steps:,.0f}"
+    return text + (f", stopped at the target: {row.stopped}/{len(row.series.runs)}" if row.stopped else "")
+
+
 def fmt_runs(s: Series) -> str:
     seeds = [r.seed for r in s.runs]
     text = f"{len(seeds)} (seed{'s' if len(seeds) > 1 else ''} {', '.join(map(str, seeds))})"
@@ -406,8 +433,13 @@ def results_markdown(rows: Sequence[TableRow], notes: Sequence[str], figures: di
         f"{n_incomplete} still running or interrupted) under: {', '.join(f'`{s}`' for s in sources)}.",
         "",
         "Normalized return: 0 = uniform random actions, 1 = the demonstrations' mean return (true env reward, "
-        "deterministic policy). *Final* is each run's last evaluation; mean with a 95% Student-t interval and the "
-        f"IQM (interquartile mean) over runs; n = runs (seeds). *Last {LAST_EVALS}*: each run's mean over its last "
+        "deterministic policy). *Final* is each run's held-out final evaluation (after its last iteration, on episode "
+        "seeds that neither training nor the periodic evaluations use); ‡k: k runs have none (still running, or made "
+        "before it was recorded), and their last periodic evaluation stands in, which for a run stopped at a target is "
+        "the stopping evaluation, a maximum by construction. Mean with a 95% Student-t interval and the "
+        f"IQM (interquartile mean) over runs; n = runs (seeds). *Env steps*: the mean; *stopped at the target* counts the "
+        "runs that ended at their first periodic evaluation at or above their stop setting, so that row did not run its "
+        f"budget. *Last {LAST_EVALS}*: each run's mean over its last "
         f"{LAST_EVALS} evaluations, averaged over the runs that did not stop early at a target. *Paper*: the authors' poster (docs/background.md, "
         f"`vgaifoso_core/paper_numbers.py`; `-v2` envs, {PAPER_ENV_STEPS / 1e6:g}M env steps, {PAPER_NUM_DEMOS} demos, read off plots), so only "
         f"rows with {PAPER_NUM_DEMOS} demos have one. *Steps to {target:g}*: mean env steps to the first evaluation at "
@@ -428,7 +460,7 @@ def results_markdown(rows: Sequence[TableRow], notes: Sequence[str], figures: di
     envs = list(dict.fromkeys(r.series.env for r in rows))
     for env in envs:
         env_rows = [r for r in rows if r.series.env == env]
-        lines += [f"## {env}", "", control_verdict(rows, env).sentence(target), "",
+        lines += [f"## {env}", "", control_scores(rows, env).sentence(target), "",
                   f"| algo | demos | n | final normalized, mean [95% CI] | IQM | last {LAST_EVALS} | paper | final return | "
                   f"steps to {target:g} | env steps | wall time |",
                   "|---|---|---|---|---|---|---|---|---|---|---|"]
@@ -437,8 +469,8 @@ def results_markdown(rows: Sequence[TableRow], notes: Sequence[str], figures: di
             paper = paper_number(s.env, s.algo, s.num_demos) if not s.variant else None
             incomplete = f" ({r.incomplete} not finished)" if r.incomplete else ""
             lines.append(f"| {s.label}{' (control)' if s.is_control else ''} | {s.num_demos} | {fmt_runs(s)}{incomplete} | "
-                         f"{fmt_interval(r.final)} | {_fmt(r.iqm)} | {_fmt(r.last_evals)} | {paper.label() if paper else '-'} | "
-                         f"{_fmt(r.final_return, 1)} | {fmt_steps(r)} | {r.env_steps:,.0f} | {fmt_duration(r.wall_time_s)} |")
+                         f"{fmt_final(r)} | {_fmt(r.iqm)} | {_fmt(r.last_evals)} | {paper.label() if paper else '-'} | "
+                         f"{_fmt(r.final_return, 1)} | {fmt_steps(r)} | {fmt_env_steps(r)} | {fmt_duration(r.wall_time_s)} |")
         lines.append("")
     notes = [*notes, *(f"{r.series.label} on {r.series.env}: its runs had step budgets of "
                        f"{' and '.join(f'{b:,}' for b in r.series.budgets)} env steps; each ran to the target or to its "

@@ -23,7 +23,7 @@ from .checkpoint import load_checkpoint, save_checkpoint
 from .config import TrainConfig
 from .demos import DemoVideo, ExpertStates
 from .envs import PairedEnv
-from .evaluation import random_return, run_episodes
+from .evaluation import FINAL_EVAL_KEY, held_out_evaluation, held_out_summary, random_return, run_episodes
 from .divergence import SKIPPED, TrainingDiverged
 from .imitation import ABSORBING_REWARD_KEY, OBSERVER_ALGOS, ObserverRole, make_reward_model
 from .phase_times import discriminator_seconds
@@ -227,6 +227,16 @@ class ImitationTrainer:
                           "normalized_return": norm}
         return dict(self.last_eval)
 
+    def held_out_evaluation(self) -> dict[str, float | int]:
+        """The reported score (`evaluation.held_out_evaluation`), logged beside the last periodic one."""
+        t0 = time.perf_counter()
+        result = held_out_evaluation(self.acting.deterministic_action, self.cfg.env, self.cfg.final_eval_episodes)
+        final = held_out_summary(result, self.info.random_return, self.info.demonstrator_return)
+        self.log(f"held-out final evaluation: normalized {final['normalized_return']:.3f} (return "
+                 f"{final['mean_return']:.1f} +- {final['std_return']:.1f}) over {final['episodes']} episodes, "
+                 f"{time.perf_counter() - t0:.1f} s")
+        return final
+
     # -- the loop --------------------------------------------------------------------------------
 
     def run(self) -> dict:
@@ -261,6 +271,7 @@ class ImitationTrainer:
                             stopped_early = True
                             break
             self.save()
+            final_eval = self.held_out_evaluation()
         finally:
             self.engine.close()
         summary = {
@@ -268,7 +279,7 @@ class ImitationTrainer:
             "iterations": self.iteration, "stopped_early": stopped_early,
             "wall_time_s": self.elapsed_before + time.time() - self.start_time,
             "demonstrator_return": self.info.demonstrator_return, "random_return": self.info.random_return,
-            "num_demos": self.demo.num_episodes, **self.last_eval,
+            "num_demos": self.demo.num_episodes, **self.last_eval, FINAL_EVAL_KEY: final_eval,
         }
         (self.out_dir / SUMMARY_FILE).write_text(json.dumps(summary, indent=2) + "\n")
         return summary
