@@ -373,3 +373,35 @@ def test_a_reports_archive_under_docs_is_not_ignored_by_git():
     check = subprocess.run(["git", "-C", str(repo), "check-ignore", archived, "runs/sweeps/x/metrics.jsonl"],
                            capture_output=True, text=True)
     assert check.stdout.split() == ["runs/sweeps/x/metrics.jsonl"], check.stderr  # the archive is not ignored
+
+
+REPO = Path(__file__).resolve().parent.parent
+
+
+def test_the_overview_redraws_the_committed_table_from_the_archives(tmp_path):
+    """docs/results/README.md is what the committed archives say, and nothing else."""
+    from vgaifoso_core.overview import OVERVIEW_FILE, make_overview
+
+    out = make_overview(REPO / "docs" / "results", tmp_path)
+    assert out.read_text() == (REPO / "docs" / "results" / OVERVIEW_FILE).read_text()
+
+
+def test_an_overview_cell_is_the_default_at_ten_demos_with_the_largest_budget():
+    from vgaifoso_core.overview import cell_text, pick_cells
+
+    base = tiny_config("gaifo", env=replace(tiny_config("gaifo").env, id="Swimmer-v5"))
+
+    def run(seed, steps, score, demos=10, **kw):
+        summary = {"num_demos": demos, "final_eval": {"normalized_return": score, "mean_return": score}}
+        return RunRecord(Path(f"r{seed}-{steps}"), replace(base, seed=seed, total_steps=steps, **kw), (), summary)
+
+    short = [run(0, 300_000, 0.2), run(1, 300_000, 0.4), run(2, 300_000, 0.6)]
+    long = [run(0, 1_000_000, 0.9), run(1, 1_000_000, 0.7)]
+    variant = [run(0, 2_000_000, 0.1, eval_episodes=3, discriminator=replace(base.discriminator, gradient_penalty=10.0))]
+    few_demos = [run(0, 2_000_000, 0.3, demos=5)]
+    rows = [table_row(s, 0.95) for s in group_runs(short + long + variant + few_demos)]
+    cell = pick_cells(rows)[("Swimmer-v5", "gaifo")]
+    assert [r.config.total_steps for r in cell.series.runs] == [1_000_000, 1_000_000]
+    half = T975[1] * np.std([0.9, 0.7], ddof=1) / math.sqrt(2)
+    assert cell_text(cell, "Swimmer-v5", "gaifo") == f"0.800 [{0.8 - half:.3f}, {0.8 + half:.3f}] · 2 seeds · 1M (poster 0.97)"
+    assert cell_text(None, "Swimmer-v5", "control-constant") == "no archived run"

@@ -290,6 +290,15 @@ def cmd_report(args: argparse.Namespace) -> int:
     """Figures and results.md from run folders (or folders holding run folders, e.g. a sweep's root)."""
     from .report import make_report
 
+    if args.overview:
+        from .overview import make_overview
+
+        if len(args.run_dirs) != 1:
+            raise ValueError("--overview draws from one results folder (the one holding the report folders)")
+        out = make_overview(args.run_dirs[0], Path(args.out), target=args.target)
+        _log(f"overview of the archives under {args.run_dirs[0]}: {out}")
+        print(json.dumps({"overview": str(out)}))
+        return 0
     report = make_report(args.run_dirs, Path(args.out), target=args.target, drop_archived=args.drop_archived)
     for note in report.notes:
         _log(f"note: {note}")
@@ -368,6 +377,9 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("run_dirs", nargs="+", metavar="RUN_DIR", help="run folders, or folders holding run folders (a sweep's root)")
     rp.add_argument("--out", required=True, help="folder for learning_curves.png, demo_count.png, observer_l2.png, results.md and runs/ (the data)")
     rp.add_argument("--target", type=float, default=0.95, help="normalized return counted as reaching the expert")
+    rp.add_argument("--overview", action="store_true",
+                    help="instead: one table of every task and algorithm (OUT/README.md) from the report archives "
+                         "(*/runs/) in the one folder given")
     rp.add_argument("--drop-archived", action="store_true",
                     help="let runs archived in OUT/runs before, and not among RUN_DIRs, go (default: refuse)")
     rp.set_defaults(func=cmd_report)

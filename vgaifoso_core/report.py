@@ -332,6 +332,11 @@ class TableRow:
         return [s for s in self.steps_to_target if s is not None]
 
 
+def _mean_of_finite(values: Sequence[float]) -> float:
+    finite = [v for v in values if not math.isnan(v)]
+    return float(np.mean(finite)) if finite else math.nan
+
+
 def table_row(s: Series, target: float) -> TableRow:
     finals = s.finals()
     returns = [r.final_return for r in s.runs if r.final_return is not None]
@@ -344,7 +349,7 @@ def table_row(s: Series, target: float) -> TableRow:
         final_return=float(np.mean(returns)) if returns else None,
         steps_to_target=tuple(r.steps_to(target) for r in s.runs),
         env_steps=float(np.mean([r.env_steps for r in s.runs])),
-        wall_time_s=float(np.nanmean([r.wall_time_s for r in s.runs])) if s.runs else math.nan,
+        wall_time_s=_mean_of_finite([r.wall_time_s for r in s.runs]),
         incomplete=sum(not r.complete for r in s.runs),
         not_held_out=sum(r.held_out is None and r.final_normalized is not None for r in s.runs),
         stopped=sum(r.stopped_early for r in s.runs),

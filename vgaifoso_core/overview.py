@@ -1,0 +1,115 @@
+"""The one table of every result: six tasks by four algorithms and the two controls, from the committed
+report archives alone.
+
+    vgaifoso report docs/results --overview --out docs/results
+
+Each cell is the default config at the poster's demo count (10) with the largest step budget any archive
+holds for it (then the most seeds): its held-out final (mean, 95% interval), seeds and budget, and the
+poster's number beside it. Variants and other demo counts stay in their own reports, linked per row.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+
+from .paper_numbers import PAPER_ENV_STEPS, PAPER_NUM_DEMOS, paper_number
+from .report import CONTROLS, RESULTS_FILE, TableRow, find_runs, fmt_interval, group_runs, table_row
+from .run_archive import ARCHIVE_DIR, dedupe_runs
+
+OVERVIEW_FILE = "README.md"
+TASKS = ("Swimmer-v5", "HalfCheetah-v5", "Hopper-v5", "Walker2d-v5", "InvertedDoublePendulum-v5", "InvertedPendulum-v5")
+"""Rows, in the order that says most first: no termination (only imitation scores), then the tasks whose
+episodes end when the robot falls, then the pendulums, where survival alone reaches the expert."""
+COLUMNS = ("vgaifo-so", "gaifo", "vgaifo", "tcn", *CONTROLS)
+
+
+def archives_under(root: Path) -> list[Path]:
+    """The report archives (`DIR/runs/`) below `root`, in a stable order."""
+    return sorted(p for p in Path(root).glob(f"*/{ARCHIVE_DIR}") if p.is_dir())
+
+
+def _budget(steps: int) -> str:
+    return f"{steps / 1e6:g}M" if steps >= 1_000_000 else f"{steps / 1e3:g}k"
+
+
+def pick_cells(rows: Sequence[TableRow]) -> dict[tuple[str, str], TableRow]:
+    """Per (env, algo): the default-config row at the poster's demo count with the largest budget, then
+    the most runs."""
+    cells: dict[tuple[str, str], TableRow] = {}
+    for r in rows:
+        s = r.series
+        if not s.default_config or s.num_demos != PAPER_NUM_DEMOS or r.final is None:
+            continue
+        key = (s.env, s.algo)
+        rank = (max(s.budgets), len(s.runs))
+        if key not in cells or rank > (max(cells[key].series.budgets), len(cells[key].series.runs)):
+            cells[key] = r
+    return cells
+
+
+def cell_text(row: TableRow | None, env: str, algo: str) -> str:
+    paper = paper_number(env, algo, PAPER_NUM_DEMOS)
+    poster = f" (poster {paper.label()})" if paper else ""
+    if row is None:
+        return f"no archived run{poster}"
+    s = row.series
+    parts = [fmt_interval(row.final), f"{len(s.runs)} seed{'s' if len(s.runs) != 1 else ''}",
+             _budget(max(s.budgets))]
+    if row.not_held_out:
+        parts.append(f"‡{row.not_held_out}")
+    if row.stopped:
+        parts.append(f"stopped at the target {row.stopped}/{len(s.runs)}")
+    return " · ".join(parts) + poster
+
+
+def overview_markdown(rows: Sequence[TableRow], sources: dict[str, list[str]]) -> str:
+    """The table; `sources`: per env, the report folders (relative to the table) whose archives fed it."""
+    cells = pick_cells(rows)
+    header = ["task", *COLUMNS, "reports"]
+    lines = [
+        "# All results",
+        "",
+        "Drawn by `vgaifoso report THIS_FOLDER --overview --out THIS_FOLDER` from the report archives "
+        f"(`*/{ARCHIVE_DIR}/`) committed beside this file, and nothing else. Each cell: the default config with "
+        f"{PAPER_NUM_DEMOS} video demos at the largest step budget an archive holds, its held-out final normalized "
+        "return (0 = uniform random actions, 1 = the demonstrations; mean and 95% Student-t interval over seeds), the "
+        "seeds and the budget. ‡k: k runs predate the held-out final evaluation, and their last periodic evaluation "
+        "stands in; *stopped at the target*: runs that ended at their first evaluation at or above 0.95, so short of "
+        "their budget. The poster: Karnan, Torabi, Warnell and Stone, *Adversarial Imitation Learning from Video using "
+        f"a State Observer* (ICRA 2022) and its poster, read off the plots, `-v2` envs at {PAPER_ENV_STEPS / 1e6:g}M "
+        "steps (HalfCheetah as an average return). The controls score without looking at the demonstrations: read "
+        "each imitator against them. Variants, other demo counts and the learning curves are in each row's reports.",
+        "",
+        "| " + " | ".join(header) + " |",
+        "|" + "---|" * len(header),
+    ]
+    for env in TASKS:
+        links = ", ".join(f"[{name}]({name}/{RESULTS_FILE})" for name in sources.get(env, [])) or "-"
+        lines.append("| " + " | ".join([env, *(cell_text(cells.get((env, algo)), env, algo) for algo in COLUMNS), links])
+                     + " |")
+    others = sorted({r.series.env for r in rows} - set(TASKS))
+    if others:
+        lines += ["", f"Archives also hold runs on {', '.join(others)}, which this table does not show."]
+    return "\n".join(lines) + "\n"
+
+
+def make_overview(root: str | Path, out_dir: str | Path, target: float = 0.95) -> Path:
+    """Write `out_dir/README.md` from the archives below `root`; returns its path. Nothing is archived:
+    the inputs are archives already."""
+    root = Path(root)
+    archives = archives_under(root)
+    if not archives:
+        raise ValueError(f"{root}: no report archives ({ARCHIVE_DIR}/ folders one level down) to draw from")
+    records, _notes = find_runs(archives)
+    records, _repeated = dedupe_runs(records)
+    rows = [table_row(s, target) for s in group_runs(records)]
+    sources: dict[str, list[str]] = {}
+    for r in records:
+        folder = next(a.parent.name for a in archives if a in r.path.parents)
+        sources.setdefault(r.env, [])
+        if folder not in sources[r.env]:
+            sources[r.env].append(folder)
+    out = Path(out_dir) / OVERVIEW_FILE
+    out.write_text(overview_markdown(rows, {env: sorted(names) for env, names in sources.items()}))
+    return out
