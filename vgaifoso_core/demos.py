@@ -42,6 +42,8 @@ DEMO_SCHEMA_VERSION = 1
 VIDEO_KIND = "vgaifoso.demo-video"
 STATES_KIND = "vgaifoso.expert-states"
 STATES_SUFFIX = ".expert-states.npz"
+NO_SEED = -1
+"""`DemoVideo.seeds` entry of an episode with no reset seed (a video import, a dataset episode set to its state)."""
 RECORD_COMMAND = "vgaifoso demos record"
 """The command that records demos, quoted in the fixes that error messages suggest."""
 
@@ -373,6 +375,17 @@ def _exists_error(path: Path) -> DemoError:
                      "to replace it")
 
 
+def check_demo_path(path: Path, env_id: str, with_states: bool = True, overwrite: bool = False) -> None:
+    """Refuse a path `save_demos` would refuse, so that a command can say so before it renders anything."""
+    if path.suffix != ".npz" or path.name.endswith(STATES_SUFFIX):
+        raise DemoError(f"demo file {path}: a demo video path must end in .npz and not in "
+                        f"{STATES_SUFFIX}: choose a path like demos/{env_id}.npz")
+    if not overwrite:
+        for target in [path] + ([states_path_for(path)] if with_states else []):
+            if target.exists():
+                raise _exists_error(target)
+
+
 def save_demos(path: str | Path, video: DemoVideo, states: ExpertStates | None = None, *,
                overwrite: bool = False) -> Path:
     """Write the video file at `path` (`.npz`) and, when given, the expert states beside it.
@@ -381,14 +394,8 @@ def save_demos(path: str | Path, video: DemoVideo, states: ExpertStates | None =
     the recording it was made with (or that recording's first episodes). Returns the video path.
     """
     path = Path(path)
-    if path.suffix != ".npz" or path.name.endswith(STATES_SUFFIX):
-        raise DemoError(f"demo file {path}: a demo video path must end in .npz and not in "
-                        f"{STATES_SUFFIX}: choose a path like demos/{video.env_id}.npz")
+    check_demo_path(path, video.env_id, with_states=states is not None, overwrite=overwrite)
     targets = [path] + ([states_path_for(path)] if states is not None else [])
-    if not overwrite:
-        for target in targets:
-            if target.exists():
-                raise _exists_error(target)
     frames_sha = _sha256(video.frames)
     if states is not None:
         mismatch = _states_vs_video(states, video)

@@ -181,6 +181,17 @@ class PairedEnv:
         frame = self._render_and_keep(reset=True)
         return np.asarray(obs, dtype=np.float64), frame
 
+    def set_physics_state(self, qpos: np.ndarray, qvel: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+        """Put the episode just reset at the physics state (qpos, qvel), as a dataset recorded it, and
+        film it as the episode's first frame: (state, frame) as `reset` gives them."""
+        if self._episode_over:
+            raise RuntimeError("set_physics_state called with no episode running: call reset() first")
+        env = self.env.unwrapped
+        env.set_state(np.asarray(qpos, dtype=np.float64), np.asarray(qvel, dtype=np.float64))  # type: ignore[attr-defined]
+        obs = env._get_obs()  # type: ignore[attr-defined]  # what reset would have returned from this state
+        frame = self._render_and_keep(reset=True)
+        return np.asarray(obs, dtype=np.float64), frame
+
     def step(self, action: np.ndarray) -> Step:
         """Apply `action`, clipped to the action bounds; no auto-reset (call `reset` after `done`)."""
         if self._episode_over:
