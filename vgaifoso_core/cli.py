@@ -18,9 +18,10 @@ from pathlib import Path
 from . import config as config_mod
 from .checkpoint import CheckpointError
 from .config import ConfigError, EnvConfig, TrainConfig
-from .demos import (DemoError, StatesPurpose, frames_sha256, load_demo_video, load_expert_states, save_demos,
-                    states_path_for)
+from .demos import (DemoError, StatesPurpose, check_demo_path, frames_sha256, load_demo_video, load_expert_states,
+                    save_demos, states_path_for)
 from .divergence import TrainingDiverged
+from .minari_demos import DEFAULT_TOLERANCE  # Minari itself is imported only by the commands that use it
 from .paths import REPO_ROOT, cache_dir, cache_entry_lock, safe_name
 from .run_lock import hold_run_lock
 from .sweep_spec import RUN_FILE, run_engine
@@ -92,13 +93,101 @@ def record_to_file(env_cfg: EnvConfig, episodes: int, out: Path, seed: int, over
 
 
 def cmd_demos_record(args: argparse.Namespace) -> int:
-    cfg = _with_overrides(_load_config(args.config), args)
-    env_cfg = replace(cfg.env, frame_height=args.frame_size or cfg.env.frame_height,
-                      frame_width=args.frame_size or cfg.env.frame_width)
+    env_cfg = _demos_env(args)
     path = record_to_file(env_cfg, args.episodes, Path(args.out), args.seed, overwrite=args.overwrite)
     video = load_demo_video(path, expect=env_cfg)
     print(json.dumps({"video": str(path), "expert_states": str(states_path_for(path)),
                       "episodes": video.num_episodes, "mean_return": video.mean_return, "frames": video.num_frames}))
+    return 0
+
+
+def _demos_env(args: argparse.Namespace) -> EnvConfig:
+    """The env and frame setup demos are made for: --config's [env], --env and --frame-size."""
+    cfg = _with_overrides(_load_config(args.config), args)
+    return replace(cfg.env, frame_height=args.frame_size or cfg.env.frame_height,
+                   frame_width=args.frame_size or cfg.env.frame_width)
+
+
+def _check_tolerance(value: float) -> None:
+    if not value >= 0:
+        raise ValueError(f"--tolerance {value}: the largest accepted drift is 0 or more")
+
+
+def cmd_demos_from_minari(args: argparse.Namespace) -> int:
+    from .envs import make_env
+    from .minari_demos import exported_record, open_dataset, rebuild_dataset, video_from_export
+
+    _check_tolerance(args.tolerance)
+    out = Path(args.out)
+    env_cfg = _demos_env(args)
+    check_demo_path(out, env_cfg.id, overwrite=args.overwrite)  # cheap checks before the dataset is read
+    make_env(env_cfg).close()
+    dataset = open_dataset(args.dataset)
+    if exported_record(dataset) is not None:  # frames already: our own video demos, written by to-minari
+        video = video_from_export(dataset, args.dataset)
+        if video.env_id != env_cfg.id:
+            raise DemoError(f"DATASET {args.dataset} holds demos of {video.env_id} but --env is {env_cfg.id}: "
+                            f"pass --env {video.env_id}")
+        save_demos(out, video, overwrite=args.overwrite)
+        load_demo_video(out, expect=replace(env_cfg, frame_height=video.frame_height, frame_width=video.frame_width,
+                                            frame_stack=video.frame_stack))
+        print(json.dumps({"video": str(out), "expert_states": None, "episodes": video.num_episodes,
+                          "mean_return": video.mean_return, "frames": video.num_frames, "rebuilt": False}))
+        return 0
+    _log(f"rebuilding {args.dataset} in {env_cfg.id} and filming it at {env_cfg.frame_height}x{env_cfg.frame_width} -> {out}")
+    rebuilt = rebuild_dataset(dataset, env_cfg, args.dataset, tolerance=args.tolerance,
+                              drop_drifting=args.drop_drifting, episodes=args.episodes, log=_log)
+    save_demos(out, rebuilt.video, rebuilt.states, overwrite=args.overwrite)
+    video = load_demo_video(out, expect=env_cfg)
+    print(json.dumps({"video": str(out), "expert_states": str(states_path_for(out)), "episodes": video.num_episodes,
+                      "mean_return": video.mean_return, "frames": video.num_frames, "rebuilt": True,
+                      "max_drift": max(c.max_drift for c in rebuilt.checks), "tolerance": args.tolerance,
+                      "checks": [c.as_dict() for c in rebuilt.checks],
+                      "dropped": [c.as_dict() for c in rebuilt.dropped]}))
+    return 0
+
+
+def cmd_demos_to_minari(args: argparse.Namespace) -> int:
+    from .minari_demos import export_minari, open_dataset
+
+    out = Path(args.out)
+    if out.exists():
+        raise ValueError(f"--out {out} already exists: choose a new folder (nothing was written)")
+    video = load_demo_video(Path(args.demos))
+    export_minari(video, out, args.dataset_id)
+    dataset = open_dataset(str(out))
+    print(json.dumps({"dataset": str(out), "dataset_id": dataset.id, "episodes": dataset.total_episodes,
+                      "steps": dataset.total_steps, "frames": video.num_frames, "actions": "missing (NaN)"}))
+    return 0
+
+
+def _numbers(text: str, flag: str, kind: type) -> list:
+    try:
+        return [kind(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise ValueError(f"{flag} {text}: expected comma-separated numbers") from None
+
+
+def cmd_demos_import(args: argparse.Namespace) -> int:
+    import imageio.v2 as imageio
+
+    from .video_import import VIEWPOINT_WARNING, check_video_paths, import_videos, viewpoint_sheet
+
+    out = Path(args.out)
+    env_cfg = _demos_env(args)
+    check_demo_path(out, env_cfg.id, with_states=False, overwrite=args.overwrite)
+    sheet = out.with_name(out.name[:-4] + ".viewpoint.png")
+    paths = [Path(v) for v in args.videos]
+    check_video_paths(paths)
+    returns = _numbers(args.demo_return, "--demo-return", float)
+    starts = _numbers(args.episode_starts, "--episode-starts", int) if args.episode_starts else None
+    video = import_videos(paths, env_cfg, returns, starts)
+    save_demos(out, video, overwrite=args.overwrite)
+    imageio.imwrite(sheet, viewpoint_sheet(video, env_cfg))
+    _log(VIEWPOINT_WARNING.format(env=env_cfg.id, sheet=sheet))
+    print(json.dumps({"video": str(out), "viewpoint": str(sheet), "episodes": video.num_episodes,
+                      "episode_lengths": list(video.episode_lengths), "frames": video.num_frames,
+                      "mean_return": video.mean_return}))
     return 0
 
 
@@ -309,7 +398,7 @@ def build_parser() -> argparse.ArgumentParser:
     ee.add_argument("--json", action="store_true")
     ee.set_defaults(func=cmd_expert_eval)
 
-    demos = sub.add_parser("demos", help="record video demonstrations").add_subparsers(dest="demos_command", required=True)
+    demos = sub.add_parser("demos", help="record, import and convert video demonstrations").add_subparsers(dest="demos_command", required=True)
     dr = demos.add_parser("record", help="render the shipped expert")
     dr.add_argument("--env", required=True)
     dr.add_argument("--episodes", type=int, default=DEFAULT_DEMO_EPISODES)
@@ -319,6 +408,35 @@ def build_parser() -> argparse.ArgumentParser:
     dr.add_argument("--seed", type=int, default=2024)
     dr.add_argument("--overwrite", action="store_true")
     dr.set_defaults(func=cmd_demos_record)
+    dm = demos.add_parser("from-minari", help="rebuild a Minari dataset's episodes in MuJoCo and film them")
+    dm.add_argument("dataset", metavar="DATASET", help="a local Minari dataset: its id (under $MINARI_DATASETS_PATH) or folder")
+    dm.add_argument("--env", required=True, help="the env the dataset was collected on (checked against it)")
+    dm.add_argument("--out", required=True, help="video file (.npz); the rebuilt states go beside it")
+    dm.add_argument("--config", help="TOML config whose [env] section sets frame size and camera")
+    dm.add_argument("--frame-size", type=int)
+    dm.add_argument("--episodes", type=int, help="only the first N episodes (default: all)")
+    dm.add_argument("--tolerance", type=float, default=DEFAULT_TOLERANCE,
+                    help="largest |rebuilt - stored| observation value accepted (default %(default)g)")
+    dm.add_argument("--drop-drifting", action="store_true", help="leave drifting episodes out instead of refusing")
+    dm.add_argument("--overwrite", action="store_true")
+    dm.set_defaults(func=cmd_demos_from_minari)
+    dt = demos.add_parser("to-minari", help="demo video file as a Minari dataset of frames (no actions)")
+    dt.add_argument("demos", metavar="FILE.npz")
+    dt.add_argument("--out", required=True, help="new folder for the dataset (Minari's <id>/data layout)")
+    dt.add_argument("--dataset-id", help="Minari dataset id (default: vgaifoso/<env>/video-v0)")
+    dt.set_defaults(func=cmd_demos_to_minari)
+    di = demos.add_parser("import", help="video files (MP4, GIF) as video-only demos")
+    di.add_argument("videos", nargs="+", metavar="VIDEO")
+    di.add_argument("--env", required=True)
+    di.add_argument("--out", required=True, help="video file (.npz); a .viewpoint.png goes beside it")
+    di.add_argument("--demo-return", required=True, metavar="R[,R...]",
+                    help="the demonstrator's true return, one for all episodes or one per episode (the normalized return divides by it)")
+    di.add_argument("--episode-starts", metavar="F[,F...]",
+                    help="frame indices where episodes start, to split one VIDEO (default: one episode per file)")
+    di.add_argument("--config", help="TOML config whose [env] section sets frame size and camera")
+    di.add_argument("--frame-size", type=int)
+    di.add_argument("--overwrite", action="store_true")
+    di.set_defaults(func=cmd_demos_import)
 
     tr = sub.add_parser("train", help="imitate from video demonstrations")
     tr.add_argument("--algo", choices=config_mod.ALGORITHMS)
