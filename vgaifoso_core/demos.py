@@ -371,8 +371,8 @@ def _write_atomic(path: Path, arrays: dict[str, np.ndarray], overwrite: bool) ->
 
 
 def _exists_error(path: Path) -> DemoError:
-    return DemoError(f"demo file {path} already exists: choose another path or pass overwrite=True "
-                     "to replace it")
+    return DemoError(f"demo file {path} already exists: choose another path, or replace it with --overwrite "
+                     "(overwrite=True)")
 
 
 def check_demo_path(path: Path, env_id: str, with_states: bool = True, overwrite: bool = False) -> None:

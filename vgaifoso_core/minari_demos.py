@@ -159,16 +159,19 @@ def _rebuild_episode(env: Any, episode: Any, meta: dict[str, Any]) -> tuple[Epis
         states.append(step.state)
         frames.append(step.frame)
         if step.done and t + 1 < steps:
-            rebuilt = np.stack(states)
-            drift = np.abs(rebuilt - stored[: len(rebuilt)]).max(axis=1)
-            raise _Drifted(EpisodeCheck(episode.id, steps, seed, start, float("inf"), t + 1),
-                           f"the rebuilt episode ended at step {t + 1}, the stored one goes on to {steps} "
-                           f"(max drift before that {drift.max():.3g})")
+            check = _check(episode.id, steps, seed, start, np.stack(states), stored)
+            raise _Drifted(check, f"the rebuilt episode ended at step {t + 1}, the stored one goes on to {steps}; "
+                                  f"its observations drifted by up to {check.max_drift:.3g} (at step "
+                                  f"{check.worst_step}) before that")
     rebuilt = np.stack(states)
-    per_step = np.abs(rebuilt - stored).max(axis=1)
+    return _check(episode.id, steps, seed, start, rebuilt, stored), rebuilt, np.stack(frames)
+
+
+def _check(index: int, steps: int, seed: int, start: str, rebuilt: np.ndarray, stored: np.ndarray) -> EpisodeCheck:
+    """The largest |rebuilt - stored| of the steps rebuilt so far, and where it was."""
+    per_step = np.abs(rebuilt - stored[: len(rebuilt)]).max(axis=1)
     worst = int(per_step.argmax())
-    check = EpisodeCheck(episode.id, steps, seed, start, float(per_step[worst]), worst)
-    return check, rebuilt, np.stack(frames)
+    return EpisodeCheck(index, steps, seed, start, float(per_step[worst]), worst)
 
 
 class _Drifted(Exception):
@@ -205,10 +208,11 @@ def rebuild_dataset(dataset: Any, env_cfg: EnvConfig, ref: str, tolerance: float
                 check, rebuilt, frames = _rebuild_episode(env, episode, meta)
                 if not check.max_drift <= tolerance:
                     raise _Drifted(check, f"its rebuilt observations drift from the stored ones by up to "
-                                          f"{check.max_drift:.3g} (at step {check.worst_step})")
+                                          f"{check.max_drift:.3g} (at step {check.worst_step}), past --tolerance "
+                                          f"{tolerance:g}")
             except _Drifted as drift:
-                message = (f"DATASET {ref}: episode {episode.id} refused: {drift.why}, past --tolerance "
-                           f"{tolerance:g}; the data was not made by this simulator and env version")
+                message = (f"DATASET {ref}: episode {episode.id} refused: {drift.why}; the data was not made by "
+                           "this simulator and env version")
                 if not drop_drifting:
                     raise DemoError(message + " (--drop-drifting leaves such episodes out)") from None
                 dropped.append(drift.check)
