@@ -216,6 +216,7 @@ def test_a_dataset_of_another_env_is_refused(tmp_path):
     (["test/ip-expert-v0", "--env", IP, "--out", "{tmp}/a.mp4"], ["must end in .npz"]),
     (["test/ip-expert-v0", "--env", "NoSuchEnv-v0", "--out", "{tmp}/a.npz"], ["unknown env id"]),
     (["test/ip-expert-v0", "--env", IP, "--out", "{tmp}/a.npz", "--tolerance", "-1"], ["--tolerance"]),
+    (["test/ip-expert-v0", "--env", IP, "--out", "{tmp}/a.npz", "--episodes", "0"], ["--episodes"]),
 ])
 def test_from_minari_bad_input_is_one_line(args, phrases, tmp_path, expert_dataset):
     refused(vgaifoso("demos", "from-minari", *[a.format(tmp=tmp_path) for a in args]), *phrases)

@@ -118,6 +118,8 @@ def cmd_demos_from_minari(args: argparse.Namespace) -> int:
     from .minari_demos import exported_record, open_dataset, rebuild_dataset, video_from_export
 
     _check_tolerance(args.tolerance)
+    if args.episodes is not None and args.episodes < 1:
+        raise ValueError(f"--episodes {args.episodes}: take at least 1 episode (or drop it: all)")
     out = Path(args.out)
     env_cfg = _demos_env(args)
     check_demo_path(out, env_cfg.id, overwrite=args.overwrite)  # cheap checks before the dataset is read
