@@ -112,6 +112,8 @@ class EpisodeCheck:
 
 @dataclass(frozen=True)
 class Rebuilt:
+    """What `rebuild_dataset` made: the demo video, its rebuilt states, and each episode's check."""
+
     video: DemoVideo
     states: ExpertStates
     checks: tuple[EpisodeCheck, ...]
@@ -140,7 +142,7 @@ def _episode_start(env: Any, episode: Any, meta: dict[str, Any]) -> tuple[np.nda
         env.reset(seed=0)
         state, frame = env.set_physics_state(np.asarray(infos["qpos"][0]), np.asarray(infos["qvel"][0]))
         return state, frame, NO_SEED, "state"
-    raise DemoError(f"episode {episode.id} has no reset seed and no recorded qpos/qvel in its infos, so it "
+    raise DemoError(f"DATASET episode {episode.id} has no reset seed and no recorded qpos/qvel in its infos, so it "
                     "cannot be rebuilt: collect the dataset with seeded resets (Minari's default)")
 
 
@@ -175,6 +177,8 @@ def _check(index: int, steps: int, seed: int, start: str, rebuilt: np.ndarray, s
 
 
 class _Drifted(Exception):
+    """An episode that does not follow its data: refused, or left out with --drop-drifting."""
+
     def __init__(self, check: EpisodeCheck, why: str):
         super().__init__(why)
         self.check = check
