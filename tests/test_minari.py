@@ -202,6 +202,14 @@ def test_episodes_without_seeds_start_from_their_recorded_state(expert_act, tmp_
     assert not np.array_equal(video.frames[0], video.frames[151])  # two different random starts
 
 
+def test_an_episode_with_neither_seed_nor_state_is_refused(tmp_path):
+    collect("test/ip-unseeded-v0", IP, [None], act=None, max_steps=10)
+    out = tmp_path / "u.npz"
+    refused(vgaifoso("demos", "from-minari", "test/ip-unseeded-v0", "--env", IP, "--out", str(out)),
+            "DATASET episode 0", "no reset seed and no recorded qpos/qvel")
+    assert not out.exists()
+
+
 def test_a_dataset_of_another_env_is_refused(tmp_path):
     collect("test/idp-random-v0", "InvertedDoublePendulum-v5", [0], act=None, max_steps=20)
     out = tmp_path / "w.npz"
