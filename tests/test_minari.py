@@ -242,15 +242,15 @@ def test_training_on_minari_made_demos_scores_as_on_our_recording(minari_made, o
     """configs/main.toml (VGAIfO-SO, 10 demos, stop at 0.95) on each file, same seed: the same score."""
     from vgaifoso_core.trainer import ImitationTrainer
 
-    cfg = load_toml(REPO / "configs" / "main.toml")
     from dataclasses import replace
 
-    cfg = replace(cfg, seed=1, total_steps=40_960)
+    cfg = replace(load_toml(REPO / "configs" / "main.toml"), seed=1, total_steps=40_960)
     scores = {}
     for name, path in (("minari", minari_made[0]), ("own", own_recording)):
         video = load_demo_video(path, expect=cfg.env)
         states = load_expert_states(path, video, StatesPurpose.OBSERVER_ANALYSIS)
         summary = ImitationTrainer(cfg, video, states, tmp_path / name, log=lambda _line: None).run()
-        scores[name] = (summary["normalized_return"], summary["env_steps"])
-    assert scores["minari"][0] >= 0.95, scores
+        # The stopping evaluation, the steps, and the held-out final evaluation (the reported score).
+        scores[name] = (summary["normalized_return"], summary["env_steps"], summary["final_eval"]["normalized_return"])
+    assert scores["minari"][0] >= 0.95 and scores["minari"][2] >= 0.8, scores
     assert scores["minari"] == scores["own"], scores
