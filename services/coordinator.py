@@ -285,7 +285,7 @@ def assemble(parts: list[WorkerBatch]) -> tuple[PPOBatch, TransitionBatch]:
     """Workers' [T, K] shares side by side as one [T, W*K] batch; transitions flattened row-major."""
     cat = lambda name: np.concatenate([getattr(p, name) for p in parts], axis=1)  # noqa: E731
     batch = PPOBatch(cat("states"), cat("next_states"), cat("actions"), cat("log_probs"), cat("values"),
-                     cat("terminated"), cat("truncated"))
+                     cat("terminated"), cat("truncated"), policy_version=min(p.policy_version for p in parts))
     steps, n = batch.states.shape[:2]
     keys_t = keys_t1 = keys_new = None
     if parts[0].keys_t is not None:

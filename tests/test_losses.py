@@ -5,8 +5,8 @@ import math
 import numpy as np
 import torch
 
-from vgaifoso_core.losses import (discriminator_loss, gradient_penalty, imitation_reward, observer_loss,
-                                  ppo_policy_loss, ppo_value_loss, tcn_reward, triplet_loss)
+from vgaifoso_core.losses import (behaviour_weights, discriminator_loss, gradient_penalty, imitation_reward,
+                                  observer_loss, ppo_policy_loss, ppo_value_loss, tcn_reward, triplet_loss)
 
 
 def test_ppo_policy_loss_clips_by_hand():
@@ -20,6 +20,18 @@ def test_ppo_policy_loss_clips_by_hand():
     assert m["clip_fraction"] == pytest_approx(2 / 3)
     ratio = np.array([1.5, 0.5, 1.1])
     assert m["approx_kl"] == pytest_approx(np.mean((ratio - 1) - np.log(ratio)))
+
+
+def test_behaviour_weights_and_the_weighted_surrogate_by_hand():
+    proximal = torch.log(torch.tensor([0.2, 0.1, 0.6]))
+    acting = torch.log(torch.tensor([0.2, 0.4, 0.3]))  # the older policy that took the actions
+    w = behaviour_weights(proximal, acting)
+    assert w.tolist() == pytest_approx([1.0, 0.25, 1.0])  # 0.6 / 0.3 = 2, truncated at 1
+    new = torch.log(torch.tensor([1.5, 0.5, 1.1])) + proximal  # ratios to the proximal policy 1.5, 0.5, 1.1
+    loss, m = ppo_policy_loss(new, proximal, torch.tensor([1.0, -1.0, 2.0]), clip_coef=0.2, sample_weight=w)
+    # the per-sample surrogates of the test above (-1.2, 0.8, -2.2), weighted 1, 0.25, 1
+    assert loss.item() == pytest_approx((-1.2 + 0.25 * 0.8 - 2.2) / 3)
+    assert m["clip_fraction"] == pytest_approx(2 / 3)
 
 
 def pytest_approx(x, rel=1e-5):

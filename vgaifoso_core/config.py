@@ -115,6 +115,11 @@ class PPOConfig:
     normalize_rewards: bool = True
     # Clip normalized observations to +-this.
     obs_clip: float = 10.0
+    # A batch acted by an older policy version (the overlapped schedule): clip the update around the
+    # learner's policy at the update's start, not the acting one, and weight each sample by that policy's
+    # probability over the acting one's, truncated at 1; its values are recomputed too (decoupled PPO).
+    # Without it the first epoch clips a batch one version old as if the policy had already moved.
+    lag_correction: bool = True
 
 
 @dataclass(frozen=True)

@@ -13,18 +13,29 @@ import torch.nn.functional as F
 
 
 def ppo_policy_loss(
-    new_log_prob: torch.Tensor, old_log_prob: torch.Tensor, advantages: torch.Tensor, clip_coef: float
+    new_log_prob: torch.Tensor, old_log_prob: torch.Tensor, advantages: torch.Tensor, clip_coef: float,
+    sample_weight: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, dict[str, float]]:
-    """Clipped surrogate, to minimize: mean(max(-A r, -A clip(r, 1-eps, 1+eps))), r = pi_new / pi_old."""
+    """Clipped surrogate, to minimize: mean(w max(-A r, -A clip(r, 1-eps, 1+eps))), r = pi_new / pi_old,
+    w = `sample_weight` (1 if None): for a batch acted by an older policy, pi_old is the learner's policy
+    at the update's start and w its probability over the acting policy's (`behaviour_weights`)."""
     log_ratio = new_log_prob - old_log_prob
     ratio = log_ratio.exp()
     unclipped = -advantages * ratio
     clipped = -advantages * ratio.clamp(1.0 - clip_coef, 1.0 + clip_coef)
-    loss = torch.max(unclipped, clipped).mean()
+    surrogate = torch.max(unclipped, clipped)
+    loss = (surrogate if sample_weight is None else sample_weight * surrogate).mean()
     with torch.no_grad():
         approx_kl = ((ratio - 1.0) - log_ratio).mean().item()  # the low-variance k3 estimator
         clip_fraction = ((ratio - 1.0).abs() > clip_coef).float().mean().item()
     return loss, {"approx_kl": approx_kl, "clip_fraction": clip_fraction}
+
+
+def behaviour_weights(proximal_log_prob: torch.Tensor, acting_log_prob: torch.Tensor, truncate: float = 1.0) -> torch.Tensor:
+    """min(pi_proximal / pi_acting, truncate) per sample: the importance weight that turns an expectation
+    under the policy that acted into one under the policy the update starts from, truncated (as V-trace
+    truncates its weights) so that a rare action of the old policy cannot dominate the batch."""
+    return (proximal_log_prob - acting_log_prob).exp().clamp(max=truncate)
 
 
 def ppo_value_loss(

@@ -13,7 +13,7 @@ import numpy as np
 import torch
 
 from .config import PPOConfig
-from .losses import ppo_policy_loss, ppo_value_loss
+from .losses import behaviour_weights, ppo_policy_loss, ppo_value_loss
 from .divergence import check_finite, undo_on_divergence
 from .networks import ActorCritic, numpy_to_tensor
 from .normalization import ReturnScaler, RunningMeanStd
@@ -100,6 +100,8 @@ class PPOBatch:
     values: np.ndarray  # [T, N] V(s_t) under the acting policy
     terminated: np.ndarray  # [T, N] bool
     truncated: np.ndarray  # [T, N] bool
+    # The policy version that acted (the oldest, where several did); None: the learner's current one.
+    policy_version: int | None = None
 
     @property
     def episode_ended(self) -> np.ndarray:
@@ -149,13 +151,21 @@ class PPOLearner:
         with torch.no_grad():
             next_values = self.policy.net.value(self.policy.normalize(batch.next_states.reshape(t_len * n_envs, -1)))
         next_values = next_values.cpu().numpy().reshape(t_len, n_envs)
-        advantages, targets = gae(scaled, batch.values, next_values, batch.terminated, ended, cfg.gamma, cfg.gae_lambda,
-                                  terminal_value)
 
         dev = self.device
         flat = lambda a: numpy_to_tensor(a.reshape(t_len * n_envs, *a.shape[2:]), dev, torch.float32)  # noqa: E731
         obs = self.policy.normalize(batch.states.reshape(t_len * n_envs, -1))
         actions, old_logp, old_values = flat(batch.actions), flat(batch.log_probs), flat(batch.values)
+        baseline, weight = batch.values, None  # V(s_t) that the advantages are measured from
+        lag = 0 if batch.policy_version is None else self.policy.version - batch.policy_version
+        if lag > 0 and cfg.lag_correction:  # acted by an older policy: start from this one (decoupled PPO)
+            with torch.no_grad():
+                proximal_logp, _, proximal_values = self.policy.net.evaluate(obs, actions)
+            weight = behaviour_weights(proximal_logp, old_logp)
+            old_logp, old_values = proximal_logp, proximal_values
+            baseline = proximal_values.cpu().numpy().astype(np.float64).reshape(t_len, n_envs)
+        advantages, targets = gae(scaled, baseline, next_values, batch.terminated, ended, cfg.gamma, cfg.gae_lambda,
+                                  terminal_value)
         adv_all, targets_all = flat(advantages), flat(targets)
 
         size = t_len * n_envs
@@ -171,7 +181,8 @@ class PPOLearner:
                 adv = adv_all[idx]
                 if cfg.normalize_advantages and mb > 1:
                     adv = (adv - adv.mean()) / (adv.std() + 1e-8)
-                pg_loss, pg_metrics = ppo_policy_loss(logp, old_logp[idx], adv, cfg.clip_coef)
+                pg_loss, pg_metrics = ppo_policy_loss(logp, old_logp[idx], adv, cfg.clip_coef,
+                                                      None if weight is None else weight[idx])
                 v_loss = ppo_value_loss(values, old_values[idx], targets_all[idx], cfg.clip_coef if cfg.clip_value else None)
                 ent = entropy.mean()
                 loss = pg_loss - cfg.entropy_coef * ent + cfg.value_coef * v_loss
@@ -196,8 +207,10 @@ class PPOLearner:
         self.policy.obs_rms.update(batch.states.reshape(t_len * n_envs, -1))
         self.updates += 1
         self.policy.version += 1
-        explained = 1.0 - np.var(targets - batch.values) / (np.var(targets) + 1e-8)
+        explained = 1.0 - np.var(targets - baseline) / (np.var(targets) + 1e-8)
+        lag_metrics = {} if weight is None else {"behaviour_weight_mean": weight.mean().item()}
         return {
+            **lag_metrics,
             **{k: v / max(count, 1) for k, v in sums.items()},
             "explained_variance": float(explained),
             "learning_rate": self.optimizer.param_groups[0]["lr"],
