@@ -4,6 +4,7 @@
 
 Phases: rendering (inside the rollout), the rest of the rollout (physics, acting), observer
 training, observer inference, discriminator, the observer analysis, rewards, PPO and evaluation.
+An archived run (a report's `runs/`) has its rows' phase times cut; its `phases.json` holds the totals.
 """
 
 from __future__ import annotations
@@ -12,23 +13,15 @@ import json
 import sys
 from pathlib import Path
 
+from vgaifoso_core.phase_times import PHASES_FILE, phase_totals
+
 
 def phase_split(run_dir: Path) -> dict[str, float]:
     rows = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines() if line.strip()]
-    total = lambda key: sum(r.get(key, 0.0) for r in rows)  # noqa: E731
-    render = total("time_render_s")
-    update = total("time_reward_model_update_s")
-    inner = {k: total(f"time_{k}_s") for k in ("observer_train", "observer_inference", "discriminator", "observer_analysis")}
-    phases = {
-        "rendering": render,
-        "stepping+acting": total("time_rollout_s") - render,
-        **inner,
-        "reward model (other)": max(0.0, update - sum(inner.values())),
-        "rewards": total("time_reward_s"),
-        "ppo": total("time_ppo_s"),
-        "evaluation": total("time_eval_s"),
-    }
-    return {k: v for k, v in phases.items() if v > 0}
+    phases = phase_totals(rows)
+    if not phases and (run_dir / PHASES_FILE).is_file():
+        return json.loads((run_dir / PHASES_FILE).read_text())
+    return phases
 
 
 def main(argv: list[str]) -> int:

@@ -16,6 +16,7 @@ from conftest import tiny_config
 from vgaifoso_core.cli import main as core_main
 from vgaifoso_core.demos import StatesPurpose, load_demo_video, load_expert_states
 from vgaifoso_core.paper_numbers import env_family, paper_number
+from vgaifoso_core.phase_times import PHASES_FILE, phase_totals
 from vgaifoso_core.report import (CURVES_FILE, DEMO_COUNT_FILE, OBSERVER_FILE, RESULTS_FILE, VARIANT_CURVES_FILE, RunRecord,
                                   Series, find_runs, group_runs, make_report, results_markdown, table_row)
 from vgaifoso_core.run_archive import (ARCHIVE_DIR, ARCHIVED_KEYS, MAX_SLUG, ArchiveError, compact_row, dedupe_runs,
@@ -208,6 +209,14 @@ def test_a_report_redrawn_from_its_archive_alone_gives_the_same_numbers(runs, tm
     moved = shutil.copytree(archive, tmp_path / "elsewhere" / ARCHIVE_DIR)  # the archive alone, away from the runs
     redrawn = make_report([moved], tmp_path / "redrawn")
     assert_same_table(table(first), table(redrawn))
+    # where the time went: the rows' phase times are cut, their totals kept beside them, and kept again
+    vgaifo_so = next(c for c in copies if c.name.startswith("vgaifo-so-n3-s3-"))
+    totals = phase_totals(metrics(runs / "vgaifo-so-s3"))
+    assert totals["observer_train"] > 0 and totals["ppo"] > 0 and totals["rendering"] > 0
+    kept = json.loads((vgaifo_so / PHASES_FILE).read_text())
+    assert kept == pytest.approx(totals, rel=1e-5)
+    again = next((tmp_path / "redrawn" / ARCHIVE_DIR).rglob(f"{vgaifo_so.name}/{PHASES_FILE}"))
+    assert json.loads(again.read_text()) == kept
     for name in (CURVES_FILE, VARIANT_CURVES_FILE, DEMO_COUNT_FILE, OBSERVER_FILE):
         assert redrawn.figures[name] is None
         assert_nontrivial_png(tmp_path / "redrawn" / name)
