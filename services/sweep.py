@@ -32,6 +32,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from vgaifoso_core import config as config_mod
+from vgaifoso_core import inputs
 from vgaifoso_core.config import CPUS_ENV
 from vgaifoso_core.run_lock import busy_message
 from vgaifoso_core.sweep_spec import (LOG_FILE, SUMMARY_FILE, SWEEP_CONFIG_FILE, PlannedRun, RunStatus, SpecError,
@@ -392,8 +393,6 @@ def cmd_sweep(args: argparse.Namespace) -> int:
             gym.spec(env)
         except gym.error.Error as exc:
             raise SpecError(f"sweep spec {args.spec}: env {env!r} is not a Gymnasium env id ({exc})") from None
-    if args.parallel is not None and args.parallel < 1:
-        raise ValueError("--parallel must be at least 1")
     address = args.address or os.environ.get("RAY_ADDRESS") or None
     jobs = run_sweep(spec, serial=args.serial, address=address, parallel=args.parallel, dry_run=args.dry_run)
     return 1 if any(j.outcome == "failed" for j in jobs) else 0
@@ -406,7 +405,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     sw.add_argument("spec", metavar="SPEC.toml", help="sweep spec (format: docs/experiments.md)")
     sw.add_argument("--serial", action="store_true", help="run the runs one by one from this process, without Ray")
     sw.add_argument("--address", help="Ray cluster to join (default: $RAY_ADDRESS, else a local Ray)")
-    sw.add_argument("--parallel", type=int, metavar="N", help="at most N runs at once (default: what the cluster holds)")
+    sw.add_argument("--parallel", type=inputs.integer(1, 100_000), metavar="N", help="at most N runs at once (default: what the cluster holds)")
     sw.add_argument("--dry-run", action="store_true", help="print the plan (what would be skipped, resumed, started) and stop")
     sw.set_defaults(func=cmd_sweep)
     return sw

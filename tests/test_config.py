@@ -1,9 +1,12 @@
 """The config: typed, frozen, strict about keys and types, and round-trips through TOML."""
 
 import dataclasses
+import math
+import re
 
 import pytest
 
+from vgaifoso_core import config
 from vgaifoso_core.config import ConfigError, TrainConfig, from_dict, load_toml, to_toml
 
 
@@ -37,7 +40,7 @@ def test_toml_round_trip(tmp_path):
     ({"env": "Hopper-v5"}, "'env' must be a table"),
     ({"algo": "gail"}, "'algo' must be one of"),
     ({"ppo": {"minibatches": 3}}, "must divide the batch"),
-    ({"env": {"frame_height": 8}}, "at least 16 pixels"),
+    ({"env": {"frame_height": 8}}, "'env.frame_height' must be a finite number in"),
     ({"env": {"camera": {"lookat": [0.0, 1.0]}}}, "must have 3 items"),
     ({"algo": "gaifo", "observer": {"joint_weight": 0.5}}, "'observer.joint_weight' trains a state observer"),
     ({"observer": {"joint_weight": 0.5}, "discriminator": {"absorbing_state": True}},
@@ -63,3 +66,59 @@ def test_overrides_keep_the_base():
     base = from_dict({"seed": 5, "ppo": {"epochs": 4}})
     cfg = from_dict({"ppo": {"gamma": 0.9}}, base)
     assert (cfg.seed, cfg.ppo.epochs, cfg.ppo.gamma) == (5, 4, 0.9)
+
+
+def _numeric_keys() -> dict[str, type]:
+    """Every numeric key of TrainConfig's sections (a list's items included), unset optional ones too."""
+    import typing
+
+    def walk(cls: type, prefix: str) -> dict[str, type]:
+        out: dict[str, type] = {}
+        for name, hint in typing.get_type_hints(cls).items():
+            args = [a for a in typing.get_args(hint) if a is not type(None)] or [hint]
+            inner = typing.get_args(args[0])[0] if typing.get_origin(args[0]) is tuple else args[0]
+            if dataclasses.is_dataclass(inner):
+                out.update(walk(inner, f"{prefix}{name}."))
+            elif inner in (int, float):
+                out[prefix + name] = inner
+        return out
+
+    return walk(TrainConfig, "")
+
+
+def _table(key: str, value: object) -> dict:
+    """The nested TOML table setting `key` to `value` (a list key: a list of that one item, or three
+    for the camera's lookat point)."""
+    default = TrainConfig()
+    for part in key.split("."):
+        default = getattr(default, part, None)
+    if isinstance(default, tuple) or key == "env.camera.lookat":
+        value = [value] * (3 if key == "env.camera.lookat" else 1)
+    table: dict = {}
+    node = table
+    *sections, last = key.split(".")
+    for section in sections:
+        node = node.setdefault(section, {})
+    node[last] = value
+    return table
+
+
+def test_every_numeric_key_has_a_range_that_holds_its_default():
+    keys = _numeric_keys()
+    assert len(keys) > 60 and set(keys) == set(config.RANGES)
+    for key, value in config.numeric_fields(TrainConfig()):
+        assert config.RANGES[key].holds(value), key
+
+
+@pytest.mark.parametrize("key", sorted(config.RANGES))
+def test_every_numeric_key_refuses_nan_inf_and_values_beyond_its_range(key):
+    """Just outside each end, nan and inf: each refused with the key named, before any run exists."""
+    rng = config.RANGES[key]
+    is_int = _numeric_keys()[key] is int
+    step = 1 if is_int else abs(rng.hi) * 1e-6 + 1e-9
+    bad = [rng.hi + step, (rng.lo if rng.lo_open else rng.lo - step)]
+    if not is_int:
+        bad += [math.nan, math.inf, -math.inf]
+    for value in bad:
+        with pytest.raises(ConfigError, match=re.escape(f"'{key}'")):
+            config.from_dict(_table(key, int(value) if is_int else value))

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import shutil
 import textwrap
 from pathlib import Path
@@ -41,6 +42,7 @@ def files(tmp_path):
         [ppo]
         gamma = 0.9999
         """)
+    (tmp_path / "ip.npz").write_bytes(b"")  # a spec's demo files must exist; what they hold is read per run
     return tmp_path
 
 
@@ -107,7 +109,16 @@ def test_grids_are_a_union_taking_missing_lists_from_the_top_level(files):
     ({"total_steps": 1.5}, ["'total_steps'", "integer"]),
     ({"algos": ["gaifo", "gail"]}, ["'algos'", "unknown algorithm 'gail'"]),
     ({"seeds": [1, 1]}, ["'seeds'", "more than once"]),
-    ({"num_demos": [0]}, ["'num_demos'", "positive"]),
+    ({"num_demos": [0]}, ["'num_demos'", "in [1, "]),
+    ({"seeds": [2**40]}, ["'seeds'", "in [0, "]),
+    ({"total_steps": 0}, ["'total_steps'", "in [1, "]),
+    ({"cpus_per_run": math.nan}, ["'cpus_per_run'", "finite"]),
+    ({"cpus_per_run": math.inf}, ["'cpus_per_run'", "finite"]),
+    ({"gpus_per_run": math.nan}, ["'gpus_per_run'", "finite"]),
+    ({"root": "base.toml"}, ["'root'", "is a file, not a folder"]),
+    ({"demos": {"InvertedPendulum-v5": "absent.npz"}}, ["'demos.InvertedPendulum-v5'", "does not exist"]),
+    ({"demos": {"InvertedPendulum-v5": "."}}, ["'demos.InvertedPendulum-v5'", "is not a file"]),
+    ({"overrides": {"ppo": {"clip_coef": math.nan}}}, ["[overrides]", "'ppo.clip_coef'", "finite"]),
     ({"num_demos": [10, 25]}, ["'num_demos'", "25 demos", "[demos]"]),
     ({"root": None}, ["'root' is required"]),
     ({"envs": ["../escape"]}, ["'envs'", "not allowed"]),
@@ -139,6 +150,8 @@ def test_bad_specs_are_refused_with_the_key_named(files, table, words):
 def to_toml_table(table: dict) -> str:
     """Just enough TOML for these tests (scalars, lists, nested tables, one array of tables)."""
     def value(v):
+        if isinstance(v, float) and not math.isfinite(v):
+            return str(v)  # TOML's nan, inf, -inf
         return json.dumps(v) if not isinstance(v, bool) else str(v).lower()
 
     lines, tables = [], []

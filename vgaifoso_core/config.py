@@ -8,6 +8,7 @@ with a message naming the key, so a typo never silently falls back to a default.
 from __future__ import annotations
 
 import dataclasses
+import math
 import tomllib
 import types
 import typing
@@ -35,6 +36,83 @@ SCHEDULES = ("strict", "overlap")
 
 class ConfigError(ValueError):
     """A configuration that cannot be used; the message names the key and the fix."""
+
+
+class Range(typing.NamedTuple):
+    """The values a numeric config key may take: lo to hi, each end included unless open."""
+
+    lo: float
+    hi: float
+    lo_open: bool = False
+
+    def holds(self, value: float) -> bool:
+        return math.isfinite(value) and (self.lo < value if self.lo_open else self.lo <= value) and value <= self.hi
+
+    def describe(self) -> str:
+        return f"in ({self.lo:g}, {self.hi:g}]" if self.lo_open else f"in [{self.lo:g}, {self.hi:g}]"
+
+
+_RATE = Range(0.0, 1.0, lo_open=True)
+_WIDTH = Range(1, 65_536)
+_ITERS = Range(1, 10**7)
+_BATCH = Range(1, 10**7)
+RANGES: dict[str, Range] = {
+    "seed": Range(0, 2**32 - 1), "total_steps": Range(1, 10**11), "num_demos": Range(1, 10**5),
+    "eval_every": _ITERS, "eval_episodes": Range(1, 10**5), "checkpoint_every": _ITERS,
+    "stop_at_normalized_return": Range(0.0, 100.0), "max_consecutive_skipped_updates": _ITERS,
+    "torch_threads": Range(1, 4096), "learner_threads": Range(0, 4096),
+    "env.frame_height": Range(16, 2048), "env.frame_width": Range(16, 2048), "env.frame_stack": Range(1, 64),
+    "env.num_envs": Range(1, 4096), "env.camera.track_body": Range(-1, 10**6),
+    "env.camera.distance": Range(0.0, 1e4, lo_open=True), "env.camera.azimuth": Range(-360.0, 360.0),
+    "env.camera.elevation": Range(-90.0, 90.0), "env.camera.lookat": Range(-1e4, 1e4),
+    "ppo.rollout_steps": Range(1, 10**7), "ppo.epochs": Range(1, 10**4), "ppo.minibatches": _BATCH,
+    "ppo.learning_rate": _RATE, "ppo.gamma": Range(0.0, 1.0, lo_open=True), "ppo.gae_lambda": Range(0.0, 1.0),
+    "ppo.clip_coef": Range(0.0, 10.0, lo_open=True), "ppo.entropy_coef": Range(0.0, 100.0),
+    "ppo.value_coef": Range(0.0, 1e3), "ppo.max_grad_norm": Range(0.0, 1e6, lo_open=True),
+    "ppo.target_kl": Range(0.0, 100.0), "ppo.hidden_sizes": _WIDTH, "ppo.init_log_std": Range(-20.0, 5.0),
+    "ppo.obs_clip": Range(0.0, 1e6, lo_open=True),
+    "observer.learning_rate": _RATE, "observer.epochs": Range(1, 10**4), "observer.minibatches_per_epoch": _BATCH,
+    "observer.batch_size": _BATCH, "observer.fifo_capacity": Range(1, 10**9), "observer.augment_shift": Range(0, 64),
+    "observer.expert_transitions_per_iteration": _BATCH, "observer.analysis_frames": _BATCH,
+    "observer.joint_weight": Range(0.0, 1e6),
+    "discriminator.hidden_sizes": _WIDTH, "discriminator.learning_rate": _RATE,
+    "discriminator.epochs": Range(1, 10**4), "discriminator.batch_size": _BATCH,
+    "discriminator.gradient_penalty": Range(0.0, 1e6), "discriminator.warmup_iterations": Range(0, 10**7),
+    "tcn.embedding_dim": _WIDTH, "tcn.margin": Range(0.0, 1e4), "tcn.positive_window": Range(0, 10**6),
+    "tcn.negative_gap": Range(1, 10**6), "tcn.pretrain_updates": Range(0, 10**8), "tcn.batch_size": _BATCH,
+    "tcn.learning_rate": _RATE,
+    "sac.buffer_size": Range(1, 10**9), "sac.learning_starts": Range(1, 10**10), "sac.batch_size": _BATCH,
+    "sac.update_every": _ITERS, "sac.gradient_steps": Range(1, 10**4), "sac.actor_update_every": Range(1, 10**4),
+    "sac.gamma": Range(0.0, 1.0, lo_open=True), "sac.tau": Range(0.0, 1.0, lo_open=True),
+    "sac.actor_learning_rate": _RATE, "sac.critic_learning_rate": _RATE, "sac.alpha_learning_rate": _RATE,
+    "sac.initial_alpha": Range(0.0, 1e4, lo_open=True), "sac.target_entropy": Range(-1e4, 1e4),
+    "sac.hidden_sizes": _WIDTH, "sac.log_std_min": Range(-100.0, 10.0), "sac.log_std_max": Range(-100.0, 10.0),
+    "sac.eval_every_steps": Range(1, 10**11), "sac.stop_at_return": Range(-1e12, 1e12),
+}
+"""Every numeric key's range (a list's: each item's), checked by `validate`: generous bounds that no
+useful run leaves, so that a typo, a sign slip, nan or inf fails at the key instead of mid-run."""
+
+
+def check_ranges(section: Any, prefix: str = "") -> None:
+    """ConfigError naming the first number of the section that is outside its range (RANGES)."""
+    for key, value in numeric_fields(section, prefix):
+        rng = RANGES[key]
+        if not rng.holds(value):
+            raise ConfigError(f"config key '{key}' must be a finite number {rng.describe()}, got {value!r}")
+
+
+def numeric_fields(section: Any, prefix: str = "") -> typing.Iterator[tuple[str, float]]:
+    """(key, value) of every number in a config section and its subsections (each item of a list);
+    None (unset) is skipped."""
+    for f in dataclasses.fields(section):
+        value = getattr(section, f.name)
+        key = prefix + f.name
+        if dataclasses.is_dataclass(value):
+            yield from numeric_fields(value, key + ".")
+        elif isinstance(value, tuple):
+            yield from ((key, v) for v in value if isinstance(v, (int, float)) and not isinstance(v, bool))
+        elif isinstance(value, (int, float)) and not isinstance(value, bool):
+            yield key, value
 
 
 @dataclass(frozen=True)
@@ -231,23 +309,11 @@ class SACConfig:
     stop_at_return: float | None = None
 
     def __post_init__(self) -> None:
+        check_ranges(self, "sac.")  # numbers first, so that an ordering below never compares a nan
         checks = [
             (self.buffer_size >= self.batch_size, "sac.buffer_size", "must hold at least one batch"),
             (self.learning_starts >= self.batch_size, "sac.learning_starts", "must be at least sac.batch_size"),
-            (self.batch_size >= 1, "sac.batch_size", "must be positive"),
-            (self.update_every >= 1, "sac.update_every", "must be positive"),
-            (self.gradient_steps >= 1, "sac.gradient_steps", "must be positive"),
-            (self.actor_update_every >= 1, "sac.actor_update_every", "must be positive"),
-            (0.0 < self.gamma <= 1.0, "sac.gamma", "must be in (0, 1]"),
-            (0.0 < self.tau <= 1.0, "sac.tau", "must be in (0, 1]"),
-            (self.actor_learning_rate > 0, "sac.actor_learning_rate", "must be positive"),
-            (self.critic_learning_rate > 0, "sac.critic_learning_rate", "must be positive"),
-            (self.alpha_learning_rate > 0, "sac.alpha_learning_rate", "must be positive"),
-            (self.initial_alpha > 0, "sac.initial_alpha", "must be positive"),
-            (len(self.hidden_sizes) >= 1 and min(self.hidden_sizes) >= 1, "sac.hidden_sizes",
-             "must list at least one positive width"),
             (self.log_std_min < self.log_std_max, "sac.log_std_min", "must be below sac.log_std_max"),
-            (self.eval_every_steps >= 1, "sac.eval_every_steps", "must be positive"),
         ]
         for ok, key, why in checks:
             if not ok:
@@ -324,38 +390,21 @@ class TrainConfig:
 
 
 def validate(cfg: TrainConfig) -> None:
-    """Refuse values no run can use, with the key named."""
-    checks = [
+    """Refuse values no run can use, with the key named: each number against its range (RANGES), then
+    the choices and the orderings between keys."""
+    check_ranges(cfg)
+    checks = [  # (SACConfig orders its own keys)
         (cfg.algo in ALGORITHMS, "algo", f"must be one of {', '.join(ALGORITHMS)}"),
-        (cfg.total_steps > 0, "total_steps", "must be positive"),
-        (cfg.num_demos > 0, "num_demos", "must be positive"),
-        (cfg.eval_every > 0, "eval_every", "must be positive"),
-        (cfg.eval_episodes > 0, "eval_episodes", "must be positive"),
-        (cfg.checkpoint_every > 0, "checkpoint_every", "must be positive"),
-        (cfg.max_consecutive_skipped_updates > 0, "max_consecutive_skipped_updates", "must be positive"),
         (cfg.device in ("auto", "cpu", "cuda"), "device", "must be auto, cpu or cuda"),
-        (cfg.torch_threads > 0, "torch_threads", "must be positive"),
-        (cfg.learner_threads >= 0, "learner_threads", "must be >= 0 (0: one per idle core)"),
         (cfg.schedule in SCHEDULES, "schedule", f"must be one of {', '.join(SCHEDULES)}"),
         (cfg.expert_algo in ("ppo", "sac"), "expert_algo", "must be ppo or sac"),
-        (cfg.env.frame_height >= 16 and cfg.env.frame_width >= 16, "env.frame_height/frame_width",
-         "must be at least 16 pixels"),
-        (cfg.env.frame_stack >= 1, "env.frame_stack", "must be at least 1"),
-        (cfg.env.num_envs >= 1, "env.num_envs", "must be at least 1"),
         (cfg.env.camera.mode in (None, "free", "track"), "env.camera.mode", "must be free or track"),
-        (cfg.ppo.rollout_steps >= 1, "ppo.rollout_steps", "must be positive"),
-        (cfg.ppo.minibatches >= 1 and cfg.batch_steps % cfg.ppo.minibatches == 0, "ppo.minibatches",
+        (cfg.batch_steps % cfg.ppo.minibatches == 0, "ppo.minibatches",
          f"must divide the batch of {cfg.batch_steps} steps"),
-        (0.0 < cfg.ppo.gamma <= 1.0, "ppo.gamma", "must be in (0, 1]"),
-        (0.0 <= cfg.ppo.gae_lambda <= 1.0, "ppo.gae_lambda", "must be in [0, 1]"),
-        (cfg.ppo.learning_rate > 0, "ppo.learning_rate", "must be positive"),
-        (cfg.observer.epochs >= 1, "observer.epochs", "must be at least 1"),
-        (cfg.observer.batch_size >= 1, "observer.batch_size", "must be positive"),
         (cfg.observer.fifo_capacity >= cfg.observer.batch_size, "observer.fifo_capacity",
          "must hold at least one minibatch"),
-        (cfg.observer.augment_shift >= 0, "observer.augment_shift", "must be >= 0"),
-        (cfg.discriminator.batch_size >= 1, "discriminator.batch_size", "must be positive"),
-        (cfg.discriminator.gradient_penalty >= 0, "discriminator.gradient_penalty", "must be >= 0"),
+        (2 * cfg.observer.augment_shift < min(cfg.env.frame_height, cfg.env.frame_width), "observer.augment_shift",
+         "must be under half the frame size"),
         (cfg.tcn.negative_gap > cfg.tcn.positive_window, "tcn.negative_gap", "must exceed tcn.positive_window"),
         # Options that only some algorithms have, refused here so that a sweep fails at its plan, not mid-way.
         (cfg.observer.joint_weight == 0 or not cfg.discriminator.absorbing_state, "observer.joint_weight",
@@ -461,6 +510,10 @@ def read_toml(path: str | Path, what: str = "config file", error: type[Exception
         return tomllib.loads(path.read_text())
     except FileNotFoundError:
         raise error(f"{what} {path} does not exist") from None
+    except IsADirectoryError:
+        raise error(f"{what} {path} is a folder; give the path of a .toml file") from None
+    except OSError as exc:  # permission denied, a file where a folder belongs on the way
+        raise error(f"{what} {path} cannot be read ({exc.strerror or exc})") from None
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
         raise error(f"{what} {path} is not valid TOML: {exc}") from None
 

@@ -52,7 +52,7 @@ from pathlib import Path
 from typing import Any
 
 from . import config as config_mod
-from .config import ALGORITHMS, ConfigError, TrainConfig, read_toml
+from .config import ALGORITHMS, RANGES, ConfigError, Range, TrainConfig, read_toml
 from .paths import safe_name
 from .run_lock import busy_pid
 
@@ -200,12 +200,11 @@ def _check_lists(lists: _Lists, where: str) -> None:
             safe_name(env, "env id")
         except ValueError as exc:
             raise SpecError(f"key '{where}envs': {exc}") from None
-    for k in lists.num_demos or ():
-        if k < 1:
-            raise SpecError(f"key '{where}num_demos' must hold positive counts, got {k}")
-    for s in lists.seeds or ():
-        if s < 0:
-            raise SpecError(f"key '{where}seeds' must hold seeds >= 0, got {s}")
+    for name, key in (("num_demos", "num_demos"), ("seeds", "seed")):  # each the range of its config key
+        rng = RANGES[key]
+        for value in getattr(lists, name) or ():
+            if not rng.holds(value):
+                raise SpecError(f"key '{where}{name}' must hold values {rng.describe()}, got {value}")
 
 
 def parse_spec(table: dict[str, Any], cwd: Path | None = None, source: Path | None = None) -> SweepSpec:
@@ -218,12 +217,11 @@ def parse_spec(table: dict[str, Any], cwd: Path | None = None, source: Path | No
     _check_lists(top, "")
     if top.root is None:
         raise SpecError("key 'root' is required: the folder the run folders go to")
-    if top.total_steps is not None and top.total_steps < 1:
-        raise SpecError("key 'total_steps' must be positive")
-    if top.cpus_per_run <= 0:
-        raise SpecError("key 'cpus_per_run' must be positive")
-    if top.gpus_per_run < 0:
-        raise SpecError("key 'gpus_per_run' must be >= 0")
+    for key, value, rng in (("total_steps", top.total_steps, RANGES["total_steps"]),
+                            ("cpus_per_run", top.cpus_per_run, Range(0.0, 4096.0, lo_open=True)),
+                            ("gpus_per_run", top.gpus_per_run, Range(0.0, 1024.0))):
+        if value is not None and not rng.holds(value):
+            raise SpecError(f"key '{key}' must be a finite number {rng.describe()}, got {value!r}")
 
     raw_grids = table.get("grid")
     if raw_grids is not None and (not isinstance(raw_grids, list) or not all(isinstance(g, dict) for g in raw_grids)):
@@ -251,9 +249,10 @@ def parse_spec(table: dict[str, Any], cwd: Path | None = None, source: Path | No
         if stray:
             raise SpecError(f"key '{key}.{stray[0]}' names an env that no grid runs; envs: {', '.join(sorted(all_envs))}")
         per_env[key] = {env: resolve(p) for env, p in paths.items()}
-    for env, path in per_env["env_configs"].items():
-        if not path.is_file():
-            raise SpecError(f"key 'env_configs.{env}': config file {path} does not exist")
+    for key in ("env_configs", "demos"):
+        for env, path in per_env[key].items():
+            if not path.is_file():
+                raise SpecError(f"key '{key}.{env}': {path} " + ("is not a file" if path.exists() else "does not exist"))
     for g in grids:
         shipped = [e for e in g.envs if e not in per_env["demos"]]
         if shipped and max(g.num_demos) > SHIPPED_DEMO_EPISODES:
@@ -272,6 +271,8 @@ def parse_spec(table: dict[str, Any], cwd: Path | None = None, source: Path | No
     config_path = resolve(top.config) if top.config else None
     if config_path is not None and not config_path.is_file():
         raise SpecError(f"key 'config': config file {config_path} does not exist")
+    if resolve(top.root).exists() and not resolve(top.root).is_dir():
+        raise SpecError(f"key 'root': {resolve(top.root)} is a file, not a folder; choose a folder for the runs")
     spec = SweepSpec(root=resolve(top.root), grids=tuple(grids), total_steps=top.total_steps, config=config_path,
                      env_configs=per_env["env_configs"], demos=per_env["demos"], overrides=overrides,
                      env_overrides=env_overrides, cpus_per_run=top.cpus_per_run, gpus_per_run=top.gpus_per_run,
