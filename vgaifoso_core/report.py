@@ -32,6 +32,7 @@ from .config import ALGORITHMS, ConfigError, TrainConfig
 from .paper_numbers import PAPER_ENV_STEPS, PAPER_NUM_DEMOS, paper_number
 from .run_archive import ARCHIVE_DIR, check_nothing_dropped, dedupe_runs, write_archive
 from .stats import Curve, Interval, aggregate_curves, first_reaching, iqm, t_interval
+from .strict_json import row_with_nan
 from .sweep_spec import CONFIG_FILE, METRICS_FILE, SUMMARY_FILE, flatten
 
 CONTROLS = ("control-constant", "control-untrained-d")
@@ -144,7 +145,7 @@ def read_jsonl(path: Path) -> list[dict]:
     for line in Path(path).read_text().splitlines():
         if line.strip():
             try:
-                rows.append(json.loads(line))
+                rows.append(row_with_nan(json.loads(line)))
             except json.JSONDecodeError:
                 continue
     return rows
@@ -158,7 +159,7 @@ def load_run(run_dir: Path) -> RunRecord:
     except ConfigError as exc:
         raise ValueError(f"its {CONFIG_FILE} does not load ({exc})") from None
     rows = tuple(read_jsonl(run_dir / METRICS_FILE)) if (run_dir / METRICS_FILE).is_file() else ()
-    summary = json.loads((run_dir / SUMMARY_FILE).read_text()) if (run_dir / SUMMARY_FILE).is_file() else None
+    summary = row_with_nan(json.loads((run_dir / SUMMARY_FILE).read_text())) if (run_dir / SUMMARY_FILE).is_file() else None
     return RunRecord(run_dir, cfg, rows, summary)
 
 

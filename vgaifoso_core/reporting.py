@@ -11,6 +11,7 @@ import numpy as np
 from .config import EnvConfig
 from .demos import DemoVideo
 from .envs import PairedEnv, play_episode
+from .strict_json import row_with_nan
 
 CURVE_FILE = "learning_curve.png"
 VIDEO_FILE = "expert_vs_imitator.gif"
@@ -18,7 +19,7 @@ VIDEO_FILE = "expert_vs_imitator.gif"
 
 def read_metrics(run_dir: Path) -> list[dict]:
     path = Path(run_dir) / "metrics.jsonl"
-    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()] if path.is_file() else []
+    return [row_with_nan(json.loads(line)) for line in path.read_text().splitlines() if line.strip()] if path.is_file() else []
 
 
 def plot_learning_curve(run_dir: Path, title: str) -> Path:

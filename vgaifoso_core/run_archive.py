@@ -21,6 +21,7 @@ import shutil
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
+from . import strict_json
 from .sweep_spec import CONFIG_FILE, METRICS_FILE, SUMMARY_FILE
 
 ARCHIVE_DIR = "runs"
@@ -138,9 +139,9 @@ def write_archive(records: Sequence, out_dir: Path, variants: Mapping[int, str])
         folder.mkdir(parents=True)
         (folder / CONFIG_FILE).write_bytes((Path(record.path) / CONFIG_FILE).read_bytes())
         if record.summary is not None:
-            (folder / SUMMARY_FILE).write_text(json.dumps(record.summary, indent=1, sort_keys=True) + "\n")
+            (folder / SUMMARY_FILE).write_text(strict_json.dumps(record.summary, indent=1, sort_keys=True) + "\n")
         (folder / METRICS_FILE).write_text(
-            "".join(json.dumps(compact_row(row), separators=(",", ":")) + "\n" for row in record.rows))
+            "".join(strict_json.dumps(compact_row(row), separators=(",", ":")) + "\n" for row in record.rows))
     old = archive.with_name(ARCHIVE_DIR + ".old")
     shutil.rmtree(old, ignore_errors=True)
     if archive.exists():

@@ -32,6 +32,7 @@ from .replay import PairedReplay, observer_fifo_capacity
 from .returns import normalized_return
 from .rollout import RolloutCollector
 from .seeding import RoleSeeds, resolve_device, seed_everything
+from . import strict_json
 
 CHECKPOINT_FILE = "checkpoint.pt"
 POLICY_FILE = "policy.pt"
@@ -245,7 +246,7 @@ class ImitationTrainer:
                 while self.iteration < cfg.num_iterations:
                     metrics = self._iteration()
                     metrics["wall_time_s"] = self.elapsed_before + time.time() - self.start_time
-                    metrics_file.write(json.dumps(metrics) + "\n")
+                    metrics_file.write(strict_json.dumps(metrics) + "\n")
                     metrics_file.flush()
                     for listener in self.listeners:
                         listener(metrics)
@@ -270,7 +271,7 @@ class ImitationTrainer:
             "demonstrator_return": self.info.demonstrator_return, "random_return": self.info.random_return,
             "num_demos": self.demo.num_episodes, **self.last_eval,
         }
-        (self.out_dir / SUMMARY_FILE).write_text(json.dumps(summary, indent=2) + "\n")
+        (self.out_dir / SUMMARY_FILE).write_text(strict_json.dumps(summary, indent=2) + "\n")
         return summary
 
     def _check_divergence(self, metrics: dict[str, float]) -> None:
@@ -348,7 +349,8 @@ def save_policy(path: Path, policy: Policy, cfg: TrainConfig, info: RunInfo, env
 def load_run_policy(run_dir: Path) -> tuple[Policy, TrainConfig, dict]:
     """The latest policy of a run folder, its config and the saved fields (env steps, normalization)."""
     tree = load_checkpoint(Path(run_dir) / POLICY_FILE,
-                           require=("config", "state_dim", "action_dim", "network", "obs_rms", "version"))
+                           require=("config", "state_dim", "action_dim", "network", "obs_rms", "version"),
+                           fix="evaluate another run, or train this one again (its checkpoint.pt is not read here)")
     cfg = config_mod.from_dict(tree["config"])
     policy = Policy(int(tree["state_dim"]), int(tree["action_dim"]), cfg.ppo)
     policy.net.load_state_dict(tree["network"])
