@@ -8,12 +8,16 @@ a checkpoint can execute code when loaded.
 from __future__ import annotations
 
 import os
+import re
 import tempfile
+import warnings
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
+
+from .inputs import is_pickle_stream
 
 _NDARRAY = "__ndarray__"
 
@@ -65,21 +69,41 @@ def save_checkpoint(path: str | Path, tree: dict) -> Path:
     return path
 
 
-def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu", require: tuple[str, ...] = ()) -> dict:
-    """The tree saved at `path`; CheckpointError if the file is missing, unreadable, or lacks a key of
-    `require` (a file of another kind, e.g. a policy.pt where a training checkpoint belongs)."""
+PICKLE_FIX = "use a file that vgaifoso wrote (tensors, numbers and strings only), not one from elsewhere"
+"""What to do about a refused pickle: nothing earlier in the same folder would be any safer."""
+
+
+def refused_pickle(path: Path, exc: BaseException) -> str | None:
+    """What pickled content `torch.load(weights_only=True)` refused in `path` ("the global posix.system",
+    "a pickle stream"), or None when the file is merely corrupt. Told apart so that a planted payload is
+    reported as one, never as damage that an earlier copy would repair."""
+    named = re.search(r"GLOBAL ([\w.]+)", str(exc))
+    if named:
+        return f"the global {named.group(1)}"
+    return "a pickle stream of objects" if is_pickle_stream(path) else None  # torch.save writes a zip
+
+
+def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu", require: tuple[str, ...] = (),
+                    fix: str = "resume from an earlier checkpoint or start a new run") -> dict:
+    """The tree saved at `path`; CheckpointError if the file is missing, holds pickled objects (refused,
+    never run), is unreadable, or lacks a key of `require` (a file of another kind, e.g. a policy.pt where
+    a training checkpoint belongs). `fix` ends the messages of damaged files: what the caller can do."""
     path = Path(path)
     if not path.is_file():
         raise CheckpointError(f"checkpoint {path} does not exist")
     try:
-        tree = torch.load(path, map_location=map_location, weights_only=True)
+        with warnings.catch_warnings():  # torch warns about a file's pickle protocol before refusing it
+            warnings.simplefilter("ignore")
+            tree = torch.load(path, map_location=map_location, weights_only=True)
     except Exception as exc:  # torch raises several types for truncated or foreign files
-        raise CheckpointError(f"checkpoint {path} is corrupt or truncated ({type(exc).__name__}); "
-                              "resume from an earlier checkpoint or start a new run") from None
+        what = refused_pickle(path, exc)
+        if what is not None:
+            raise CheckpointError(f"checkpoint {path} holds pickled objects ({what}), which could run code when "
+                                  f"loaded, so it was refused and nothing in it ran: {PICKLE_FIX}") from None
+        raise CheckpointError(f"checkpoint {path} is corrupt or truncated ({type(exc).__name__}); {fix}") from None
     if not isinstance(tree, dict):
-        raise CheckpointError(f"checkpoint {path} does not hold a checkpoint dict")
+        raise CheckpointError(f"checkpoint {path} does not hold a checkpoint dict; {fix}")
     missing = [key for key in require if key not in tree]
     if missing:
-        raise CheckpointError(f"checkpoint {path} is not a file of the expected kind (no '{missing[0]}'); "
-                              "resume from an earlier checkpoint or start a new run")
+        raise CheckpointError(f"checkpoint {path} is not a file of the expected kind (no '{missing[0]}'); {fix}")
     return _decode(tree)

@@ -35,6 +35,7 @@ import numpy as np
 
 from vgaifoso_core.config import CameraConfig, EnvConfig
 from vgaifoso_core.frames import gather_channels, stack_indices
+from vgaifoso_core.inputs import is_pickle_stream
 
 DEMO_SCHEMA_VERSION = 1
 """Version of both file layouts; bumped whenever a reader of the old layout would misread the new."""
@@ -369,8 +370,24 @@ def _write_atomic(path: Path, arrays: dict[str, np.ndarray], overwrite: bool) ->
 
 
 def _exists_error(path: Path) -> DemoError:
-    return DemoError(f"demo file {path} already exists: choose another path or pass overwrite=True "
+    return DemoError(f"demo file {path} already exists: choose another path, or pass --overwrite (overwrite=True) "
                      "to replace it")
+
+
+def check_demos_target(path: str | Path, overwrite: bool, with_states: bool, env_id: str = "ENV") -> Path:
+    """Whether a recording may be saved at `path` (a .npz video path; its states file beside it when
+    `with_states`): callers check before they render, save_demos again before it writes."""
+    path = Path(path)
+    if path.suffix != ".npz" or path.name.endswith(STATES_SUFFIX):
+        raise DemoError(f"demo file {path}: a demo video path must end in .npz and not in "
+                        f"{STATES_SUFFIX}: choose a path like demos/{env_id}.npz")
+    targets = [path] + ([states_path_for(path)] if with_states else [])
+    for target in targets:
+        if target.is_dir():
+            raise DemoError(f"demo file {target} is a folder: choose a file path like demos/{env_id}.npz")
+        if not overwrite and target.exists():
+            raise _exists_error(target)
+    return path
 
 
 def save_demos(path: str | Path, video: DemoVideo, states: ExpertStates | None = None, *,
@@ -380,15 +397,7 @@ def save_demos(path: str | Path, video: DemoVideo, states: ExpertStates | None =
     The states file records a checksum of each episode's frames, so it is only ever accepted with
     the recording it was made with (or that recording's first episodes). Returns the video path.
     """
-    path = Path(path)
-    if path.suffix != ".npz" or path.name.endswith(STATES_SUFFIX):
-        raise DemoError(f"demo file {path}: a demo video path must end in .npz and not in "
-                        f"{STATES_SUFFIX}: choose a path like demos/{video.env_id}.npz")
-    targets = [path] + ([states_path_for(path)] if states is not None else [])
-    if not overwrite:
-        for target in targets:
-            if target.exists():
-                raise _exists_error(target)
+    path = check_demos_target(path, overwrite, with_states=states is not None, env_id=video.env_id)
     frames_sha = _sha256(video.frames)
     if states is not None:
         mismatch = _states_vs_video(states, video)
@@ -420,7 +429,7 @@ def save_demos(path: str | Path, video: DemoVideo, states: ExpertStates | None =
             "video_episode_sha256": _episode_sha256(video),
             "states_sha256": _sha256(states.states),
         }
-        _write_atomic(targets[1], {"meta": _meta_array(states_meta),
+        _write_atomic(states_path_for(path), {"meta": _meta_array(states_meta),
                                    "states": np.ascontiguousarray(states.states)}, overwrite)
     _write_atomic(path, {"meta": _meta_array(meta), "frames": np.ascontiguousarray(video.frames)},
                   overwrite)
@@ -458,7 +467,14 @@ def _read_npz(path: Path, label: str) -> dict[str, np.ndarray]:
         raise DemoError(f"{label} {path} is not a file: pass the path of the .npz file")
     corrupt = f"{label} {path} is corrupt or truncated"
     try:
-        loaded = np.load(path, allow_pickle=False)
+        try:
+            loaded = np.load(path, allow_pickle=False)
+        except ValueError:
+            if not is_pickle_stream(path):  # numpy calls any file that is no npy or zip "pickled data"
+                raise
+            raise DemoError(f"{label} {path} holds pickled objects (a pickle stream, not an npz archive), which "
+                            f"could run code when loaded, so it was refused and nothing in it ran: "
+                            f"{_record_fix()}") from None
         if not isinstance(loaded, np.lib.npyio.NpzFile):
             raise DemoError(f"{corrupt} (not an npz archive): restore it from a copy or {_record_fix()}")
         with loaded as npz:
@@ -469,8 +485,9 @@ def _read_npz(path: Path, label: str) -> dict[str, np.ndarray]:
                 except ValueError as exc:
                     if "pickle" not in str(exc):
                         raise
-                    raise DemoError(f"{label} {path} holds an object array '{key}', which would need "
-                                    f"pickle; refused: {_record_fix()}") from None
+                    raise DemoError(f"{label} {path} holds pickled objects (an object array '{key}'), which "
+                                    f"could run code when loaded, so it was refused and nothing in it ran: "
+                                    f"{_record_fix()}") from None
                 if not isinstance(value, np.ndarray):
                     raise DemoError(f"{label} {path} holds a member '{key}' that is not an array: "
                                     f"{_record_fix()}")

@@ -81,7 +81,7 @@ def load_expert(env_id: str, root: Path | None = None) -> Expert:
             f"Train one with `vgaifoso expert train --env {env_id}`"
         )
     meta = json.loads((folder / META_FILE).read_text())
-    tree = load_checkpoint(folder / POLICY_FILE)
+    tree = load_checkpoint(folder / POLICY_FILE, fix=f"train the expert again with `vgaifoso expert train --env {env_id}`")
     algorithm = tree.get("algorithm", "ppo")
     if algorithm == "sac":
         return Expert(SACActor.from_tree(tree), meta)
