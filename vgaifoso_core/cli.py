@@ -16,11 +16,14 @@ from dataclasses import replace
 from pathlib import Path
 
 from . import config as config_mod
+from . import inputs
+from .strict_json import dumps as json_line
 from .checkpoint import CheckpointError
 from .config import ConfigError, EnvConfig, TrainConfig
-from .demos import (DemoError, StatesPurpose, frames_sha256, load_demo_video, load_expert_states, save_demos,
-                    states_path_for)
+from .demos import (DemoError, StatesPurpose, check_demos_target, frames_sha256, load_demo_video, load_expert_states,
+                    save_demos, states_path_for)
 from .divergence import TrainingDiverged
+from .inputs import SEED, UsageError, config_integer, integer, real
 from .paths import REPO_ROOT, cache_dir, cache_entry_lock, safe_name
 from .run_lock import hold_run_lock
 from .sweep_spec import RUN_FILE, run_engine
@@ -59,11 +62,11 @@ def cmd_expert_train(args: argparse.Namespace) -> int:
     preset = EXPERT_CONFIGS / f"{safe_name(args.env, 'env id')}.toml"
     base = config_mod.load_toml(preset) if preset.is_file() and not args.config else None
     cfg = _with_overrides(_load_config(args.config, base), args)
+    out = inputs.output_folder("--out", args.out) if args.out else expert_path(cfg.env.id)
     make_env(cfg.env).close()  # an unknown env id fails here, before anything is written
-    out = Path(args.out) if args.out else expert_path(cfg.env.id)
     _log(f"training a {cfg.expert_algo.upper()} expert for {cfg.env.id}: {cfg.total_steps} steps, seed {cfg.seed} -> {out}")
     meta = train_expert(cfg, out, log=_log)
-    print(json.dumps({k: meta[k] for k in ("env", "mean_return", "std_return", "training_steps", "wall_time_s")}))
+    print(json_line({k: meta[k] for k in ("env", "mean_return", "std_return", "training_steps", "wall_time_s")}))
     return 0
 
 
@@ -74,7 +77,7 @@ def cmd_expert_eval(args: argparse.Namespace) -> int:
     result = evaluate_expert(expert, args.episodes, seed=args.seed)
     out = {"env": args.env, "mean_return": result.mean_return, "std_return": result.std_return,
            "episodes": args.episodes}
-    print(json.dumps(out) if args.json else f"{args.env}: mean return {result.mean_return:.1f} +- {result.std_return:.1f} "
+    print(json_line(out) if args.json else f"{args.env}: mean return {result.mean_return:.1f} +- {result.std_return:.1f} "
           f"over {args.episodes} episodes")
     return 0
 
@@ -92,12 +95,17 @@ def record_to_file(env_cfg: EnvConfig, episodes: int, out: Path, seed: int, over
 
 
 def cmd_demos_record(args: argparse.Namespace) -> int:
+    from .envs import make_env
+
+    out = inputs.output_file("--out", args.out, suffix=".npz")
+    check_demos_target(out, overwrite=args.overwrite, with_states=True)  # before anything is rendered
     cfg = _with_overrides(_load_config(args.config), args)
-    env_cfg = replace(cfg.env, frame_height=args.frame_size or cfg.env.frame_height,
-                      frame_width=args.frame_size or cfg.env.frame_width)
-    path = record_to_file(env_cfg, args.episodes, Path(args.out), args.seed, overwrite=args.overwrite)
-    video = load_demo_video(path, expect=env_cfg)
-    print(json.dumps({"video": str(path), "expert_states": str(states_path_for(path)),
+    if args.frame_size is not None:  # through TrainConfig, so that the size is checked like a config's
+        cfg = replace(cfg, env=replace(cfg.env, frame_height=args.frame_size, frame_width=args.frame_size))
+    make_env(cfg.env).close()  # an unknown env id fails here, before the expert is loaded
+    path = record_to_file(cfg.env, args.episodes, out, args.seed, overwrite=args.overwrite)
+    video = load_demo_video(path, expect=cfg.env)
+    print(json_line({"video": str(path), "expert_states": str(states_path_for(path)),
                       "episodes": video.num_episodes, "mean_return": video.mean_return, "frames": video.num_frames}))
     return 0
 
@@ -123,6 +131,9 @@ def default_demos(env_cfg: EnvConfig) -> Path:
 
 # -- train / eval --------------------------------------------------------------------------------
 
+
+EPISODES = integer(1, 100_000)
+"""--episodes of the commands that play episodes."""
 
 CHECKPOINT_KEYS = ("config", "iteration", "wall_time_s", "engine")  # what `ImitationTrainer.restore` reads
 
@@ -169,9 +180,10 @@ def cmd_train(args: argparse.Namespace, engine_factory=None, listeners=None, eng
             raise _not_a_run(out)
     else:
         new_cfg = _with_overrides(_load_config(args.config), args)
-        make_env(new_cfg.env).close()
         out = Path(args.out) if args.out else \
             REPO_ROOT / "runs" / f"{new_cfg.algo}-{new_cfg.env.id}-s{new_cfg.seed}-{time.strftime('%Y%m%d-%H%M%S')}"
+        inputs.output_folder("--out", out)
+        make_env(new_cfg.env).close()
     with hold_run_lock(out):
         return _train(args, out, new_cfg, engine_factory, listeners, engine_kind)
 
@@ -239,7 +251,7 @@ def _train(args: argparse.Namespace, out: Path, new_cfg: TrainConfig | None, eng
     video = side_by_side_video(out, trainer.demo, trainer.acting.deterministic_action, cfg.env)
     _log(f"done: normalized return {summary.get('normalized_return', float('nan')):.3f} after {summary['env_steps']} env steps "
          f"in {summary['wall_time_s']:.0f}s; curve {curve}; video {video}; metrics {out / 'metrics.jsonl'}")
-    print(json.dumps({**summary, "run_dir": str(out), "learning_curve": str(curve), "video": str(video)}))
+    print(json_line({**summary, "run_dir": str(out), "learning_curve": str(curve), "video": str(video)}))
     return 0
 
 
@@ -248,8 +260,6 @@ def cmd_eval(args: argparse.Namespace) -> int:
     from .returns import normalized_return
     from .trainer import load_run_policy
 
-    if args.noise_scale < 0:
-        raise ValueError(f"--noise-scale {args.noise_scale}: the scale is 0 or more (0: the mean action)")
     if args.sampled and args.noise_scale not in (0.0, 1.0):
         raise ValueError(f"--noise-scale {args.noise_scale} with --sampled (scale 1): give one of them")
     noise_scale = 1.0 if args.sampled else args.noise_scale
@@ -266,7 +276,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
            "mean_length": result.mean_length, "env_steps": int(tree["env_steps"]),
            "algo": cfg.algo, "env": cfg.env.id, "episodes": args.episodes,
            "actions": "deterministic" if noise_scale == 0 else "sampled", "noise_scale": noise_scale}
-    print(json.dumps(out) if args.json else " ".join(f"{k}={v}" for k, v in out.items()))
+    print(json_line(out) if args.json else " ".join(f"{k}={v}" for k, v in out.items()))
     return 0
 
 
@@ -274,13 +284,13 @@ def cmd_report(args: argparse.Namespace) -> int:
     """Figures and results.md from run folders (or folders holding run folders, e.g. a sweep's root)."""
     from .report import make_report
 
-    report = make_report(args.run_dirs, Path(args.out), target=args.target, drop_archived=args.drop_archived)
+    report = make_report(args.run_dirs, inputs.output_folder("--out", args.out), target=args.target, drop_archived=args.drop_archived)
     for note in report.notes:
         _log(f"note: {note}")
     drawn = [name for name, why in report.figures.items() if why is None]
     _log(f"report of {sum(len(r.series.runs) for r in report.rows)} runs in {report.out_dir}: {report.results.name}, "
          f"{', '.join(drawn) or 'no figures'}")
-    print(json.dumps({"results": str(report.results), "archive": str(report.archive),
+    print(json_line({"results": str(report.results), "archive": str(report.archive),
                       "figures": {k: str(report.out_dir / k) for k in drawn},
                       "not_drawn": {k: v for k, v in report.figures.items() if v is not None}}))
     return 0
@@ -290,21 +300,21 @@ def cmd_report(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="vgaifoso", description=__doc__.splitlines()[0])
+    p = inputs.OneLineParser(prog="vgaifoso", description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="command", required=True)
 
     expert = sub.add_parser("expert", help="train or evaluate demonstrators").add_subparsers(dest="expert_command", required=True)
     et = expert.add_parser("train", help="PPO or SAC on the true reward")
     et.add_argument("--env", required=True)
     et.add_argument("--config", help="TOML config (default: configs/experts/<ENV>.toml when present)")
-    et.add_argument("--total-steps", type=int)
-    et.add_argument("--seed", type=int)
+    et.add_argument("--total-steps", type=config_integer("total_steps"))
+    et.add_argument("--seed", type=SEED)
     et.add_argument("--out", help="expert folder (default: experts/<ENV>)")
     et.set_defaults(func=cmd_expert_train)
     ee = expert.add_parser("eval", help="mean return of a shipped expert")
     ee.add_argument("--env", required=True)
-    ee.add_argument("--episodes", type=int, default=10)
-    ee.add_argument("--seed", type=int, default=1000)
+    ee.add_argument("--episodes", type=EPISODES, default=10)
+    ee.add_argument("--seed", type=SEED, default=1000)
     ee.add_argument("--experts", help="experts folder (default: the shipped experts/)")
     ee.add_argument("--json", action="store_true")
     ee.set_defaults(func=cmd_expert_eval)
@@ -312,11 +322,11 @@ def build_parser() -> argparse.ArgumentParser:
     demos = sub.add_parser("demos", help="record video demonstrations").add_subparsers(dest="demos_command", required=True)
     dr = demos.add_parser("record", help="render the shipped expert")
     dr.add_argument("--env", required=True)
-    dr.add_argument("--episodes", type=int, default=DEFAULT_DEMO_EPISODES)
+    dr.add_argument("--episodes", type=EPISODES, default=DEFAULT_DEMO_EPISODES)
     dr.add_argument("--out", required=True, help="video file (.npz); the expert's states go beside it")
     dr.add_argument("--config", help="TOML config whose [env] section sets frame size and camera")
-    dr.add_argument("--frame-size", type=int)
-    dr.add_argument("--seed", type=int, default=2024)
+    dr.add_argument("--frame-size", type=config_integer("env.frame_height"))
+    dr.add_argument("--seed", type=SEED, default=2024)
     dr.add_argument("--overwrite", action="store_true")
     dr.set_defaults(func=cmd_demos_record)
 
@@ -325,9 +335,9 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--env")
     tr.add_argument("--demos", help="demo video file (default: recorded from the shipped expert, cached)")
     tr.add_argument("--config", help="TOML config; flags override it")
-    tr.add_argument("--total-steps", type=int)
-    tr.add_argument("--num-demos", type=int)
-    tr.add_argument("--seed", type=int)
+    tr.add_argument("--total-steps", type=config_integer("total_steps"))
+    tr.add_argument("--num-demos", type=config_integer("num_demos"))
+    tr.add_argument("--seed", type=SEED)
     tr.add_argument("--device", choices=("auto", "cpu", "cuda"))
     tr.add_argument("--out", help="run folder (default: runs/<algo>-<env>-s<seed>-<time>)")
     tr.add_argument("--resume", metavar="RUN_DIR",
@@ -336,19 +346,19 @@ def build_parser() -> argparse.ArgumentParser:
 
     ev = sub.add_parser("eval", help="evaluate a run's latest policy on the true reward")
     ev.add_argument("run_dir")
-    ev.add_argument("--episodes", type=int, default=10)
-    ev.add_argument("--seed", type=int, default=777)
+    ev.add_argument("--episodes", type=EPISODES, default=10)
+    ev.add_argument("--seed", type=SEED, default=777)
     ev.add_argument("--json", action="store_true")
     ev.add_argument("--sampled", action="store_true",
                     help="sample actions from the policy as in training (default: its mean action, as the trainer evaluates)")
-    ev.add_argument("--noise-scale", type=float, default=0.0, metavar="F",
+    ev.add_argument("--noise-scale", type=real(0.0, 100.0), default=0.0, metavar="F",
                     help="act with the mean plus F times the policy's own noise (0: the mean, 1: as --sampled)")
     ev.set_defaults(func=cmd_eval)
 
     rp = sub.add_parser("report", help="learning curves, demo-count bars, observer error and a results table from run folders")
     rp.add_argument("run_dirs", nargs="+", metavar="RUN_DIR", help="run folders, or folders holding run folders (a sweep's root)")
     rp.add_argument("--out", required=True, help="folder for learning_curves.png, demo_count.png, observer_l2.png, results.md and runs/ (the data)")
-    rp.add_argument("--target", type=float, default=0.95, help="normalized return counted as reaching the expert")
+    rp.add_argument("--target", type=real(0.0, 100.0), default=0.95, help="normalized return counted as reaching the expert")
     rp.add_argument("--drop-archived", action="store_true",
                     help="let runs archived in OUT/runs before, and not among RUN_DIRs, go (default: refuse)")
     rp.set_defaults(func=cmd_report)
@@ -378,8 +388,12 @@ def main(argv: list[str] | None = None, build=build_parser) -> int:
     args = build().parse_args(argv)
     try:
         return args.func(args)
-    except (ConfigError, DemoError, CheckpointError, FileNotFoundError, ValueError) as exc:
+    except (ConfigError, DemoError, CheckpointError, UsageError, FileNotFoundError, ValueError) as exc:
         print(f"vgaifoso: error: {exc}", file=sys.stderr)
+        return 2
+    except OSError as exc:  # the machine refused (permission, a folder where a file belongs, a full disk)
+        where = f"{exc.filename}: " if exc.filename else ""
+        print(f"vgaifoso: error: {where}{exc.strerror or exc}", file=sys.stderr)
         return 2
     except TrainingDiverged as exc:
         print(f"vgaifoso: error: {exc}", file=sys.stderr)
