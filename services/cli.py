@@ -3,6 +3,11 @@
 `vgaifoso train` starts a local Ray (or joins `--address` / $RAY_ADDRESS), runs rollout workers and
 learner actors, serves Prometheus metrics, and writes the same run folder as the serial trainer.
 `--serial` runs everything in this process (tests, debugging), and serves the same metrics.
+
+The Redis password never needs to be on the command line, where every user of the machine can read it
+(`ps`, /proc/PID/cmdline, a Ray job's entrypoint): `--replay redis://host:port/db` takes it from
+$VGAIFOSO_REDIS_PASSWORD or from the file `--replay-password-file` names. A password in the URL is
+still accepted, with a warning.
 """
 
 from __future__ import annotations
@@ -12,18 +17,55 @@ import functools
 import os
 import sys
 import uuid
+from collections.abc import Mapping
+from pathlib import Path
+from urllib.parse import quote
 
 from vgaifoso_core import cli as core_cli
+from vgaifoso_core import inputs
+from vgaifoso_core.inputs import PASSWORD_ENV, UsageError
+
+
+def replay_url(url: str, password_file: str | None, environ: Mapping[str, str]) -> str:
+    """The `--replay` URL with its password put in (in memory only: what the store's clients connect
+    with), from the URL itself, else --replay-password-file, else $VGAIFOSO_REDIS_PASSWORD; a URL without
+    any stays as it is (a server without a password). Every part of the URL is checked first."""
+    parts = inputs.redis_url("--replay", url)
+    if parts.password is not None:
+        if password_file:
+            raise UsageError("--replay carries a password and --replay-password-file names another; give one of them")
+        core_cli._log(f"warning: --replay holds a password, which any user of this machine can read in its "
+                      f"process list; pass it in ${PASSWORD_ENV} or --replay-password-file instead")
+        return url
+    if password_file:
+        path = Path(password_file)
+        try:
+            password = path.read_text().rstrip("\r\n")
+        except OSError as exc:
+            raise UsageError(f"--replay-password-file {path} cannot be read ({exc.strerror or exc})") from None
+        if not password:
+            raise UsageError(f"--replay-password-file {path} is empty; put the Redis password in it")
+    else:
+        password = environ.get(PASSWORD_ENV, "")
+        if not password:
+            return url
+    user = quote(parts.username, safe="") if parts.username else ""
+    return parts._replace(netloc=f"{user}:{quote(password, safe='')}@{parts.netloc.rpartition('@')[2]}").geturl()
 
 
 def check_replay(spec: str, run_id: str, cfg) -> None:
-    """Before Ray starts or anything is written: the replay store answers, takes the password, and has
-    room for at least the observer's FIFO of frames (StoreError subclasses, whose messages name the fix)."""
+    """Before Ray starts or anything is written: the replay store answers, takes the password, has the
+    database asked for, and has room for at least the observer's FIFO of frames. A refusal names
+    --replay (with the password masked) and the fix."""
     from .replay import RedisStore, open_store
+    from .replay.store import StoreError
 
-    with open_store(spec, run_id, cfg.observer.fifo_capacity) as store:
-        if isinstance(store, RedisStore) and cfg.is_visual:
-            store.check_room(cfg.observer.fifo_capacity, cfg.env.frame_height * cfg.env.frame_width * 3)
+    try:
+        with open_store(spec, run_id, cfg.observer.fifo_capacity) as store:
+            if isinstance(store, RedisStore) and cfg.is_visual:
+                store.check_room(cfg.observer.fifo_capacity, cfg.env.frame_height * cfg.env.frame_width * 3)
+    except (StoreError, ValueError) as exc:
+        raise UsageError(f"--replay {inputs.redacted(spec)}: {exc}") from None
 
 
 def cmd_train(args: argparse.Namespace) -> int:
@@ -34,13 +76,15 @@ def cmd_train(args: argparse.Namespace) -> int:
     if args.serial and args.replay:
         raise ValueError("--replay needs the Ray runtime: the --serial mode keeps its replay in the process; "
                          "drop one of the two")
-    if not 0 <= args.metrics_port <= 65535:
-        raise ValueError(f"--metrics-port {args.metrics_port} is not a TCP port: "
-                         "use 1 to 65535, or 0 to pick a free one")
+    if args.replay_password_file and not args.replay:
+        raise UsageError("--replay-password-file is the password of a --replay URL; give --replay too, or drop it")
+    replay = replay_url(args.replay, args.replay_password_file, os.environ) if args.replay else None
     run_id = uuid.uuid4().hex[:12]
     cfg = core_cli.resolve_config(args)
-    if args.replay and not args.serial:
-        check_replay(args.replay, run_id, cfg)
+    if args.out and not args.resume:
+        inputs.output_folder("--out", args.out)
+    if replay:
+        check_replay(replay, run_id, cfg)
     exporter = MetricsExporter(run=run_id, algo=cfg.algo, env=cfg.env.id)
     try:
         port = exporter.start_http(args.metrics_host, args.metrics_port)
@@ -53,7 +97,7 @@ def cmd_train(args: argparse.Namespace) -> int:
             return core_cli.cmd_train(args, listeners=[exporter.record_iteration])
         from .coordinator import RayEngine, RuntimeOptions
 
-        runtime = RuntimeOptions(address=args.address or os.environ.get("RAY_ADDRESS"), replay=args.replay,
+        runtime = RuntimeOptions(address=args.address or os.environ.get("RAY_ADDRESS"), replay=replay,
                                  workers=args.workers, envs_per_worker=args.envs_per_worker, run_id=run_id)
         return core_cli.cmd_train(args, engine_factory=functools.partial(RayEngine, runtime=runtime),
                                   listeners=[exporter.record_iteration], engine_kind="ray")
@@ -68,11 +112,15 @@ def build_parser() -> argparse.ArgumentParser:
     group.add_argument("--serial", action="store_true", default=None,
                        help="run in this one process, without Ray (a resumed run: as it ran before)")
     group.add_argument("--address", help="Ray cluster to join (default: $RAY_ADDRESS, else a local Ray)")
-    group.add_argument("--replay", help="replay store: a redis://[:password@]host:port/db URL (default: embedded)")
-    group.add_argument("--workers", type=int, default=2, help="rollout worker actors")
-    group.add_argument("--envs-per-worker", type=int, default=2, help="envs stepped by each worker")
+    group.add_argument("--replay", help="replay store: a redis://host:port/db URL (default: embedded); the password "
+                                        f"comes from ${PASSWORD_ENV} or --replay-password-file")
+    group.add_argument("--replay-password-file", metavar="FILE",
+                       help=f"file holding the Redis password of --replay (instead of ${PASSWORD_ENV})")
+    group.add_argument("--workers", type=inputs.integer(1, 4096), default=2, help="rollout worker actors")
+    group.add_argument("--envs-per-worker", type=inputs.integer(1, 4096), default=2, help="envs stepped by each worker")
     group.add_argument("--metrics-host", default="127.0.0.1", help="Prometheus exporter address (loopback by default)")
-    group.add_argument("--metrics-port", type=int, default=0, help="exporter port; 0 picks a free one and prints it")
+    group.add_argument("--metrics-port", type=inputs.port_or_zero, default=0,
+                       help="exporter port; 0 picks a free one and prints it")
     train.set_defaults(func=cmd_train)
     from . import sweep
 

@@ -357,3 +357,25 @@ def test_a_reports_archive_under_docs_is_not_ignored_by_git():
     check = subprocess.run(["git", "-C", str(repo), "check-ignore", archived, "runs/sweeps/x/metrics.jsonl"],
                            capture_output=True, text=True)
     assert check.stdout.split() == ["runs/sweeps/x/metrics.jsonl"], check.stderr  # the archive is not ignored
+
+
+def _refuse_constant(name: str) -> float:
+    raise ValueError(f"{name} is not JSON")
+
+
+def test_json_written_holds_no_nan_and_reads_back_as_nan(tmp_path):
+    """What the trainer and the archive write (strict_json.dumps) parses under a strict reader, with
+    non-finite numbers as null, and the report's reader turns those nulls back into nan."""
+    from vgaifoso_core import strict_json
+    from vgaifoso_core.report import read_jsonl
+
+    row = {"iteration": 2, "loss": math.nan, "kl": np.float32("inf"), "returns": [1.5, -math.inf], "ok": 0.25}
+    assert json.dumps({"loss": math.nan}) == "{\"loss\": NaN}"  # the default writer: what strict readers refuse
+    text = strict_json.dumps(row)
+    parsed = json.loads(text, parse_constant=_refuse_constant)
+    assert parsed == {"iteration": 2, "loss": None, "kl": None, "returns": [1.5, None], "ok": 0.25}
+    (tmp_path / "metrics.jsonl").write_text(text + "\n")
+    (back,) = read_jsonl(tmp_path / "metrics.jsonl")
+    assert math.isnan(back["loss"]) and math.isnan(back["kl"]) and back["ok"] == 0.25 and back["iteration"] == 2
+    with pytest.raises(TypeError):
+        strict_json.dumps({"not json": object()})  # anything else JSON cannot hold still fails loudly

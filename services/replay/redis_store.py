@@ -34,7 +34,7 @@ from redis.retry import Retry
 
 from .records import DEFAULT_MAX_RECORD_BYTES, RecordError, StepRecord, decode_record, encode_record
 from .store import (
-    Key, ReplayStore, StackBatch, StoreAuthError, StoreFullError, StoreUnavailableError, assemble,
+    Key, ReplayStore, StackBatch, StoreAuthError, StoreDatabaseError, StoreFullError, StoreUnavailableError, assemble,
     check_batch, check_capacity, check_run_id, check_sample_args, signature, uniform_ranks,
 )
 
@@ -142,7 +142,8 @@ class RedisStore(ReplayStore):
             retry=Retry(NoBackoff(), 0), decode_responses=False,
         )
         kwargs = self._client.connection_pool.connection_kwargs
-        self.where = f"{kwargs.get('host', kwargs.get('path', '?'))}:{kwargs.get('port', '')}/{kwargs.get('db', 0)}"
+        self.db = int(kwargs.get("db", 0) or 0)
+        self.where = f"{kwargs.get('host', kwargs.get('path', '?'))}:{kwargs.get('port', '')}/{self.db}"
         self._index_script = self._client.register_script(_INDEX)
         self._ranks_script = self._client.register_script(_RANKS)
         try:
@@ -159,9 +160,15 @@ class RedisStore(ReplayStore):
             try:
                 return fn()
             except AuthenticationError as err:
-                raise StoreAuthError(f"Redis at {self.where} refused the credentials in the URL: "
-                                     f"{str(err).rstrip('.')}; put the server's password in it, as "
-                                     "redis://:PASSWORD@host:port/db") from None
+                raise StoreAuthError(f"Redis at {self.where} refused the credentials: {str(err).rstrip('.')}; "
+                                     f"give the server's password (vgaifoso train reads it from "
+                                     f"$VGAIFOSO_REDIS_PASSWORD or --replay-password-file)") from None
+            except redis.ResponseError as err:
+                if "DB index is out of range" not in str(err):
+                    raise
+                raise StoreDatabaseError(f"Redis at {self.where} has no database {self.db} (its `databases` "
+                                         "setting is lower; 16 unless changed): use an index the server has, "
+                                         "0 if in doubt") from None
             except OutOfMemoryError as err:
                 raise StoreFullError(
                     f"Redis at {self.where} is out of memory (maxmemory reached, noeviction) during {what}: "

@@ -13,10 +13,10 @@ import re
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Sequence
 from typing import NamedTuple, TypeVar
-from urllib.parse import urlsplit
 
 import numpy as np
 
+from vgaifoso_core.inputs import redacted
 from vgaifoso_core.replay import uniform_ranks  # noqa: F401  (re-exported: the stores sample with it)
 
 from .records import StepRecord
@@ -40,6 +40,10 @@ class StoreUnavailableError(StoreError):
 
 class StoreAuthError(StoreUnavailableError):
     """The server refused the credentials (wrong or missing password)."""
+
+
+class StoreDatabaseError(StoreError):
+    """The server has no database of the URL's index (its `databases` setting is lower)."""
 
 
 class StoreFullError(StoreError):
@@ -201,18 +205,6 @@ def check_sample_args(n: int, stack: int) -> None:
         raise ValueError(f"n and stack must be >= 1, got n={n}, stack={stack}")
 
 
-def _redacted(spec: str) -> str:
-    """The spec with any password in it masked, for error messages."""
-    try:
-        parts = urlsplit(spec)
-    except ValueError:
-        return "<unparsable>"
-    if parts.password is None:
-        return spec
-    netloc = parts.netloc.replace(f":{parts.password}@", ":***@", 1)
-    return parts._replace(netloc=netloc).geturl()
-
-
 def open_store(spec: str | None, run_id: str, capacity: int, **options: object) -> ReplayStore:
     """The store a run's config names: None or "embedded" (in process), or a Redis URL
     "redis://[:password@]host:port/db" ("rediss://" for TLS); options go to RedisStore."""
@@ -226,7 +218,7 @@ def open_store(spec: str | None, run_id: str, capacity: int, **options: object) 
         from .redis_store import RedisStore
 
         return RedisStore(spec, run_id, capacity, **options)  # type: ignore[arg-type]
-    shown = _redacted(spec) if isinstance(spec, str) else repr(spec)
+    shown = redacted(spec) if isinstance(spec, str) else repr(spec)
     raise ValueError(
         f"replay store spec {shown!r} not understood; use None or 'embedded' (in process), "
         "or 'redis://[:password@]host:port/db' ('rediss://' for TLS)"

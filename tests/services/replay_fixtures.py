@@ -94,11 +94,11 @@ class RedisLauncher:
         self.root = root
         self.servers: list[RedisServer] = []
 
-    def start(self, maxmemory: str = "256mb", appendonly: bool = False) -> RedisServer:
+    def start(self, maxmemory: str = "256mb", appendonly: bool = False, password: str = PASSWORD) -> RedisServer:
         port = free_port()
         directory = self.root / f"redis-{port}"
         directory.mkdir()
-        server = RedisServer(port, directory, maxmemory, appendonly)
+        server = RedisServer(port, directory, maxmemory, appendonly, password)
         self.servers.append(server)
         server.start()
         return server

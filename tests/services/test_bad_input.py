@@ -16,6 +16,8 @@ import dataclasses
 import io
 import json
 import os
+import pickle
+import shlex
 import shutil
 import socket
 import subprocess
@@ -219,6 +221,95 @@ def nothing_stored(url: str) -> None:
         assert client.dbsize() == 0, "a refused run left keys in Redis"
 
 
+class Planted:
+    """What an attacker puts in a file: unpickling it runs a shell command (here, one that makes a
+    marker file, which the case's check then looks for)."""
+
+    def __init__(self, marker: Path):
+        self.marker = marker
+
+    def __reduce__(self):
+        return os.system, (f"touch {shlex.quote(str(self.marker))}",)
+
+
+def never_ran(b: Bench) -> Planted:
+    """A payload for the case's files, and a check (after the command) that it did not run."""
+    payload = Planted(b.tmp / "payload-ran")
+
+    def check() -> None:
+        assert not payload.marker.exists(), f"the payload planted in {b.tmp} ran"
+    b.checks.append(check)
+    return payload
+
+
+def pickled_checkpoint(b: Bench) -> dict[str, str]:
+    """checkpoint.pt replaced by a torch.save of a tree with an object in it (a GLOBAL os.system)."""
+    import torch
+
+    run = b.copy_run()
+    torch.save({"config": {}, "iteration": 1, "wall_time_s": 0.0, "engine": "serial", "x": never_ran(b)},
+               run / "checkpoint.pt")
+    return {"run": str(run)}
+
+
+def pickled_policy(b: Bench) -> dict[str, str]:
+    """policy.pt replaced by a plain pickle stream (what pickle.dump writes, no torch zip)."""
+    run = b.copy_run()
+    (run / "policy.pt").write_bytes(pickle.dumps(never_ran(b), protocol=4))
+    return {"run": str(run)}
+
+
+def pickled_demos(b: Bench) -> dict[str, str]:
+    return {"demos": str(b.write("demos.npz", pickle.dumps(never_ran(b), protocol=2)))}
+
+
+def object_array_demos(b: Bench) -> dict[str, str]:
+    """A real npz whose frames member is an object array (np.save pickles it)."""
+    with np.load(b.demos, allow_pickle=False) as npz:
+        arrays = {k: npz[k].copy() for k in npz.files}
+    arrays["frames"] = np.array([never_ran(b)], dtype=object)
+    buffer = io.BytesIO()
+    np.savez(buffer, **arrays)
+    return {"demos": str(b.write("demos.npz", buffer.getvalue()))}
+
+
+def a_file(b: Bench) -> dict[str, str]:
+    return {"file": str(b.write("a-file", "not a folder\n"))}
+
+
+def run_and_file(b: Bench) -> dict[str, str]:
+    return {**run_folder(b), **a_file(b)}
+
+
+def existing_recording(b: Bench) -> dict[str, str]:
+    return {"file": str(b.write("old.npz", b"an earlier recording"))}
+
+
+def folder_named_npz(b: Bench) -> dict[str, str]:
+    (b.tmp / "dir.npz").mkdir()
+    return {"file": str(b.tmp / "dir.npz")}
+
+
+def sweep_spec(root: str) -> Callable[[Bench], dict[str, str]]:
+    """A valid one-run sweep spec whose root is `root` ({tmp} and {file} filled in)."""
+
+    def prepare(b: Bench) -> dict[str, str]:
+        values = {"tmp": str(b.tmp), **a_file(b)}
+        spec = f'root = "{root.format(**values)}"\nalgos = ["gaifo"]\nenvs = ["InvertedPendulum-v5"]\n' \
+               'num_demos = [1]\ntotal_steps = 256\n'
+        return {**values, "spec": str(b.write("spec.toml", spec))}
+    return prepare
+
+
+def redis_db(index: str) -> Callable[[Bench], dict[str, str]]:
+    """The shared test server's URL, with database `index` (redis-server has 16 by default)."""
+
+    def prepare(b: Bench) -> dict[str, str]:
+        server = b.request.getfixturevalue("redis_server")
+        return {"url": f"redis://:{PASSWORD}@127.0.0.1:{server.port}/{index}"}
+    return prepare
+
+
 def port_in_use(b: Bench) -> dict[str, str]:
     sock = socket.socket()
     sock.bind(("127.0.0.1", 0))
@@ -236,6 +327,7 @@ class Case:
     prepare: Callable[[Bench], dict[str, str]]
     argv: tuple[str, ...]  # after `vgaifoso`; {placeholders} from the harness and from prepare
     expect: tuple[str, ...]  # fragments of the error line: the problem, and the fix where there is one
+    absent: tuple[str, ...] = ()  # fragments that must not be anywhere on stderr (a wrong fix, work done)
 
 
 def swap(base: tuple[str, ...], **flags: str) -> tuple[str, ...]:
@@ -251,6 +343,11 @@ def swap(base: tuple[str, ...], **flags: str) -> tuple[str, ...]:
 
 
 RECORD_FIX = "record the demos again with `vgaifoso demos record"
+RECORD = ("demos", "record", "--env", "InvertedPendulum-v5", "--episodes", "1", "--out", "{tmp}/new.npz")
+EVAL = ("eval", "{run}", "--episodes", "1")
+REPORT = ("report", "{run}", "--out", "{tmp}/report")
+PICKLE = ("holds pickled objects", "so it was refused and nothing in it ran")
+RENDERED = ("recording",)  # demos record's log line once it renders: a refusal must come before it
 
 CASES = [
     Case("demos-missing", nothing, swap(TRAIN, demos="{tmp}/absent.npz"), ("does not exist", RECORD_FIX)),
@@ -291,18 +388,92 @@ CASES = [
     Case("redis-unreachable", unreachable_redis, RAY_TRAIN + ("--replay", "{url}"),
          ("cannot reach Redis at 127.0.0.1:", "check that the server is running")),
     Case("redis-wrong-password", wrong_password, RAY_TRAIN + ("--replay", "{url}"),
-         ("refused the credentials", "redis://:PASSWORD@host:port/db")),
+         ("--replay redis://:***@", "refused the credentials", "VGAIFOSO_REDIS_PASSWORD or --replay-password-file")),
     Case("redis-full", full_redis, RAY_TRAIN + ("--replay", "{url}"),
          ("MiB free under its maxmemory", "raise the server's maxmemory or lower the replay capacity")),
     Case("port-above-65535", nothing, swap(TRAIN, metrics_port="70000"),
-         ("--metrics-port 70000 is not a TCP port", "use 1 to 65535, or 0 to pick a free one")),
-    Case("port-negative", nothing, swap(TRAIN, metrics_port="-1"), ("--metrics-port -1 is not a TCP port",)),
+         ("argument --metrics-port: 70000 is not a TCP port", "use 1 to 65535, or 0 to pick a free one")),
+    Case("port-negative", nothing, swap(TRAIN, metrics_port="-1"), ("argument --metrics-port: -1 is not a TCP port",)),
     Case("port-in-use", port_in_use, swap(TRAIN, metrics_port="{port}"),
          ("cannot serve metrics on 127.0.0.1:", "choose another --metrics-port")),
     Case("serial-with-redis", nothing, TRAIN + ("--replay", "redis://:pw@127.0.0.1:1/0"),
          ("--replay needs the Ray runtime", "drop one of the two")),
     Case("eval-foreign-policy", foreign_policy, ("eval", "{run}"),
-         ("is not a file of the expected kind", "start a new run")),
+         ("is not a file of the expected kind", "evaluate another run, or train this one again"),
+         absent=("earlier checkpoint",)),
+    # pickled objects in any file a command reads: refused as such, never "corrupt", never run
+    Case("checkpoint-pickle", pickled_checkpoint, RESUME, (*PICKLE, "the global posix.system"),
+         absent=("corrupt", "earlier checkpoint")),
+    Case("eval-policy-pickle", pickled_policy, EVAL, (*PICKLE, "a pickle stream"),
+         absent=("corrupt", "earlier checkpoint")),
+    Case("demos-pickle", pickled_demos, TRAIN, (*PICKLE, RECORD_FIX), absent=("corrupt",)),
+    Case("demos-object-array", object_array_demos, TRAIN, (*PICKLE, "object array 'frames'"), absent=("corrupt",)),
+    # paths: a file where a folder belongs and the reverse, before anything is made
+    Case("out-is-a-file", a_file, swap(TRAIN, out="{file}"), ("--out", "is a file, not a folder")),
+    Case("out-under-a-file", a_file, swap(TRAIN, out="{file}/run"), ("--out", "is a file, not a folder",
+                                                                      "choose a path under a folder")),
+    Case("ray-out-is-a-file", a_file, swap(RAY_TRAIN, out="{file}"), ("--out", "is a file, not a folder")),
+    Case("config-is-a-folder", nothing, swap(TRAIN, config="{tmp}"), ("config file", "is a folder")),
+    Case("demos-is-a-folder", nothing, swap(TRAIN, demos="{tmp}"), ("is not a file",)),
+    Case("expert-out-is-a-file", a_file, ("expert", "train", "--env", "InvertedPendulum-v5", "--total-steps", "256",
+                                          "--out", "{file}"), ("--out", "is a file, not a folder")),
+    Case("report-out-is-a-file", run_and_file, swap(REPORT, out="{file}"), ("--out", "is a file, not a folder")),
+    Case("record-out-suffix", nothing, swap(RECORD, out="{tmp}/new.mp4"), ("--out", "must end in .npz"),
+         absent=RENDERED),
+    Case("record-out-exists", existing_recording, swap(RECORD, out="{file}"), ("already exists", "--overwrite"),
+         absent=RENDERED),
+    Case("record-out-is-a-folder", folder_named_npz, swap(RECORD, out="{file}"), ("--out", "is a folder"),
+         absent=RENDERED),
+    Case("record-out-under-a-file", a_file, swap(RECORD, out="{file}/new.npz"), ("--out", "is a file, not a folder"),
+         absent=RENDERED),
+    Case("sweep-spec-is-a-folder", nothing, ("sweep", "--dry-run", "{tmp}"), ("sweep spec", "is a folder")),
+    Case("sweep-root-is-a-file", sweep_spec("{file}"), ("sweep", "--dry-run", "{spec}"),
+         ("key 'root'", "is a file, not a folder")),
+    # numbers: types, ranges, finiteness, on the flags and in config files
+    Case("total-steps-negative", nothing, swap(TRAIN, total_steps="-5"),
+         ("argument --total-steps: -5 is out of range: use 1 to",)),
+    Case("seed-not-an-integer", nothing, swap(TRAIN, seed="1.5"), ("argument --seed: '1.5' is not an integer",)),
+    Case("seed-beyond-32-bits", nothing, swap(TRAIN, seed=str(2**40)), ("argument --seed:", "use 0 to 4294967295")),
+    Case("num-demos-zero", nothing, swap(TRAIN, num_demos="0"), ("argument --num-demos: 0 is out of range",)),
+    Case("workers-zero", nothing, swap(RAY_TRAIN, workers="0"), ("argument --workers: 0 is out of range",)),
+    Case("envs-per-worker-huge", nothing, swap(RAY_TRAIN, envs_per_worker="100000"),
+         ("argument --envs-per-worker: 100000 is out of range",)),
+    Case("port-not-a-number", nothing, swap(TRAIN, metrics_port="http"), ("argument --metrics-port: 'http' is not a TCP port",)),
+    Case("eval-noise-nan", run_folder, EVAL + ("--noise-scale", "nan"), ("argument --noise-scale: nan is not a finite",)),
+    Case("eval-noise-negative", run_folder, EVAL + ("--noise-scale", "-1"), ("argument --noise-scale: -1 is out of range",)),
+    Case("eval-episodes-zero", run_folder, swap(EVAL, episodes="0"), ("argument --episodes: 0 is out of range",)),
+    Case("report-target-inf", run_folder, REPORT + ("--target", "inf"), ("argument --target: inf is not a finite",)),
+    Case("record-frame-size-tiny", nothing, RECORD + ("--frame-size", "8"), ("argument --frame-size: 8 is out of range",),
+         absent=RENDERED),
+    Case("record-episodes-negative", nothing, swap(RECORD, episodes="-3"), ("argument --episodes: -3 is out of range",)),
+    Case("sweep-parallel-zero", sweep_spec("{tmp}/sweep"), ("sweep", "--dry-run", "--parallel", "0", "{spec}"),
+         ("argument --parallel: 0 is out of range",)),
+    Case("config-nan", config_file("[ppo]\n", "[ppo]\nclip_coef = nan\n"), TRAIN,
+         ("config key 'ppo.clip_coef' must be a finite number in (0, 10]", "got nan")),
+    Case("config-inf", config_file("[observer]\n", "[observer]\nlearning_rate = inf\n"), TRAIN,
+         ("config key 'observer.learning_rate' must be a finite number", "got inf")),
+    Case("config-negative", config_file("epochs = 1\n[observer]", "epochs = -1\n[observer]"), TRAIN,
+         ("config key 'ppo.epochs' must be a finite number in [1, 10000]", "got -1")),
+    Case("config-huge-frames", config_file("[env]\n", "[env]\nframe_height = 100000\n"), TRAIN,
+         ("config key 'env.frame_height' must be a finite number in [16, 2048]",)),
+    Case("config-unordered", config_file("[observer]\n", "[observer]\naugment_shift = 40\n"), TRAIN,
+         ("config key 'observer.augment_shift' must be under half the frame size",)),
+    # Redis URLs: every part checked, each message naming --replay, the password masked
+    Case("redis-port-out-of-range", nothing, RAY_TRAIN + ("--replay", f"redis://:{PASSWORD}@127.0.0.1:99999/0"),
+         ("--replay redis://:***@127.0.0.1:99999/0", "Port out of range", "a port of 1 to 65535")),
+    Case("redis-port-not-a-number", nothing, RAY_TRAIN + ("--replay", "redis://127.0.0.1:sixty/0"),
+         ("--replay redis://127.0.0.1:sixty/0", "a port of 1 to 65535")),
+    Case("redis-not-a-redis-url", nothing, RAY_TRAIN + ("--replay", "http://127.0.0.1:6379/0"),
+         ("--replay http://127.0.0.1:6379/0: not a Redis URL",)),
+    Case("redis-db-not-an-index", nothing, RAY_TRAIN + ("--replay", "redis://127.0.0.1:1/zero"),
+         ("--replay", "database 'zero' is not an index",)),
+    Case("redis-db-the-server-lacks", redis_db("99"), RAY_TRAIN + ("--replay", "{url}"),
+         ("--replay redis://:***@127.0.0.1:", "has no database 99", "use an index the server has")),
+    Case("redis-password-file-missing", nothing,
+         RAY_TRAIN + ("--replay", "redis://127.0.0.1:1/0", "--replay-password-file", "{tmp}/absent"),
+         ("--replay-password-file", "cannot be read")),
+    Case("redis-password-file-alone", nothing, RAY_TRAIN + ("--replay-password-file", "{config}"),
+         ("--replay-password-file is the password of a --replay URL",)),
 ]
 
 
@@ -329,6 +500,8 @@ def check_refusal(case: Case, proc: subprocess.CompletedProcess, argv: list[str]
         ("Traceback" not in proc.stderr, "a traceback"),
         (last.startswith("vgaifoso: error: "), "the last stderr line is not `vgaifoso: error: ...`"),
         *((fragment in last, f"{fragment!r} not in the error line") for fragment in case.expect),
+        *((fragment not in proc.stderr, f"{fragment!r} on stderr") for fragment in case.absent),
+        (PASSWORD not in proc.stderr, "the Redis password on stderr"),
         (proc.stdout == "", "output on stdout (a summary of a run that did not happen?)"),
         (not out.exists(), f"{out} was created"),
         (after == before, f"files changed: {sorted(set(after.items()) ^ set(before.items()))[:4]}"),
