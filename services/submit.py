@@ -16,8 +16,10 @@ Settings come from environment variables (flags override them):
     VGAIFOSO_SEED             --seed                           default: the config's
     VGAIFOSO_WORKERS          --workers                        default 2
     VGAIFOSO_ENVS_PER_WORKER  --envs-per-worker                default 2
-    VGAIFOSO_REPLAY           --replay redis:// URL            default: the embedded store
-    VGAIFOSO_METRICS_HOST     exporter bind address            default 127.0.0.1 (0.0.0.0 to be scraped)
+    VGAIFOSO_REPLAY           --replay redis://host:port/db    default: the embedded store
+                              (no password in it: see below)
+    VGAIFOSO_METRICS_HOST     exporter bind address            default 127.0.0.1 (to be scraped: the
+                              head's address on the private network Prometheus scrapes from)
     VGAIFOSO_METRICS_PORT     exporter port (0: a free one)    default 0
     VGAIFOSO_OUT              run folder on the head           default: runs/... inside the job's
                               (unpacked, temporary) working dir, so give an absolute path to keep it
@@ -28,12 +30,18 @@ Settings come from environment variables (flags override them):
 
 MUJOCO_GL and PYOPENGL_PLATFORM (egl unless set here) and the other variables of
 `services.actors.FORWARDED_ENV` that are set here reach the job through `--runtime-env-json`.
+
+No secret is sent with the job. Its entrypoint is the driver's argv, logged here, stored by the job
+API and shown by `ray job list`; its runtime env is also in this process's argv. So a Redis URL that
+carries a password is refused, and the job's driver takes the password from $VGAIFOSO_REDIS_PASSWORD
+in the environment of the head node it runs on (docs/deployment.md).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import secrets
 import shlex
@@ -43,6 +51,8 @@ import sys
 import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field, fields, replace
+
+from vgaifoso_core.inputs import PASSWORD_ENV, redacted, redis_url
 
 from .actors import FORWARDED_ENV
 
@@ -129,8 +139,22 @@ class SubmitSettings:
     env_vars: Mapping[str, str] = field(default_factory=lambda: dict(RENDER_ENV_DEFAULTS))
 
     def __post_init__(self) -> None:
-        if self.workers < 1 or self.envs_per_worker < 1:
-            raise ValueError("workers and envs per worker must be at least 1")
+        ranges = (("VGAIFOSO_WORKERS", self.workers, 1, 4096), ("VGAIFOSO_ENVS_PER_WORKER", self.envs_per_worker, 1, 4096),
+                  ("VGAIFOSO_METRICS_PORT", self.metrics_port, 0, 65535), ("VGAIFOSO_TOTAL_STEPS", self.total_steps, 1, None),
+                  ("VGAIFOSO_SEED", self.seed, 0, 2**32 - 1), ("VGAIFOSO_HEAD_TIMEOUT_S", self.head_timeout_s, 1e-3, 1e7))
+        for name, value, lo, hi in ranges:
+            if value is not None and not (math.isfinite(value) and lo <= value and (hi is None or value <= hi)):
+                raise ValueError(f"{name}={value!r} is out of range: use {lo} to {hi if hi is not None else 'any'}")
+        if self.replay is not None:
+            parts = redis_url("VGAIFOSO_REPLAY", self.replay)
+            if parts.password is not None:
+                raise ValueError(f"VGAIFOSO_REPLAY={redacted(self.replay)} carries a password, which would travel in the "
+                                 f"job's entrypoint (argv, logs, the job API); give redis://host:port/db and set "
+                                 f"{PASSWORD_ENV} on the head node, where the job's driver runs")
+        for arg in self.extra_args:
+            if arg.startswith(("redis://", "rediss://")) and redis_url("VGAIFOSO_EXTRA_ARGS", arg).password is not None:
+                raise ValueError(f"VGAIFOSO_EXTRA_ARGS holds {redacted(arg)}: a password in the job's entrypoint; "
+                                 f"set {PASSWORD_ENV} on the head node instead")
         if not self.address.startswith(("http://", "https://")):
             raise ValueError(f"RAY_ADDRESS={self.address!r}: the job API is an http(s):// address, e.g. "
                              "http://ray-head:8265 (not the GCS host:6379)")
@@ -313,6 +337,9 @@ def main(argv: Sequence[str] | None = None, environ: Mapping[str, str] | None = 
         return 2
     if s.submission_id is None:
         s = replace(s, submission_id=f"vgaifoso-{s.algo or 'run'}-{secrets.token_hex(4)}")
+    if (os.environ if environ is None else environ).get(PASSWORD_ENV):
+        _log(f"note: {PASSWORD_ENV} is set here but is not sent with the job (it would show in its runtime env "
+             "and entrypoint); the job's driver reads it on the head node")
     command = submit_argv(s, args.ray or _ray_executable())
     if args.dry_run:
         print(shlex.join(command))

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import socket
 import subprocess
 import sys
@@ -21,7 +22,7 @@ REPO = Path(__file__).resolve().parents[2]
 FULL_ENV = {
     "RAY_ADDRESS": "http://ray-head:8265", "VGAIFOSO_ALGO": "gaifo", "VGAIFOSO_ENV": "Hopper-v5",
     "VGAIFOSO_CONFIG": "configs/swimmer.toml", "VGAIFOSO_TOTAL_STEPS": "20000", "VGAIFOSO_SEED": "7",
-    "VGAIFOSO_WORKERS": "4", "VGAIFOSO_ENVS_PER_WORKER": "3", "VGAIFOSO_REPLAY": "redis://:pw@redis:6379/0",
+    "VGAIFOSO_WORKERS": "4", "VGAIFOSO_ENVS_PER_WORKER": "3", "VGAIFOSO_REPLAY": "redis://redis:6379/0",
     "VGAIFOSO_METRICS_HOST": "0.0.0.0", "VGAIFOSO_METRICS_PORT": "9400", "VGAIFOSO_OUT": "/runs/hopper",
     "VGAIFOSO_EXTRA_ARGS": "--num-demos 5 --demos '/data/my demos.npz'", "VGAIFOSO_SUBMISSION_ID": "hopper-1",
 }
@@ -40,7 +41,7 @@ def test_every_variable_reaches_the_train_command_in_order():
     s = SubmitSettings.from_env(FULL_ENV)
     assert train_argv(s) == [
         "vgaifoso", "train", "--config", "configs/swimmer.toml", "--algo", "gaifo", "--env", "Hopper-v5",
-        "--total-steps", "20000", "--seed", "7", "--replay", "redis://:pw@redis:6379/0", "--out", "/runs/hopper",
+        "--total-steps", "20000", "--seed", "7", "--replay", "redis://redis:6379/0", "--out", "/runs/hopper",
         "--workers", "4", "--envs-per-worker", "3", "--metrics-host", "0.0.0.0", "--metrics-port", "9400",
         "--num-demos", "5", "--demos", "/data/my demos.npz"]
 
@@ -60,12 +61,19 @@ def test_empty_variables_count_as_unset():
 
 @pytest.mark.parametrize("env, message", [
     ({"VGAIFOSO_WORKERS": "two"}, "VGAIFOSO_WORKERS='two' is not an integer"),
-    ({"VGAIFOSO_WORKERS": "0"}, "at least 1"),
+    ({"VGAIFOSO_WORKERS": "0"}, "VGAIFOSO_WORKERS=0 is out of range: use 1 to 4096"),
+    ({"VGAIFOSO_METRICS_PORT": "70000"}, "VGAIFOSO_METRICS_PORT=70000 is out of range"),
+    ({"VGAIFOSO_SEED": "-1"}, "VGAIFOSO_SEED=-1 is out of range"),
+    ({"VGAIFOSO_HEAD_TIMEOUT_S": "nan"}, "VGAIFOSO_HEAD_TIMEOUT_S=nan is out of range"),
+    ({"VGAIFOSO_REPLAY": "redis://redis:99999/0"}, "VGAIFOSO_REPLAY redis://redis:99999/0: Port out of range"),
+    ({"VGAIFOSO_REPLAY": "redis://:hunter2@redis:6379/0"}, "VGAIFOSO_REPLAY=redis://:***@redis:6379/0 carries a password"),
+    ({"VGAIFOSO_EXTRA_ARGS": "--replay redis://:hunter2@redis:6379/0"}, "VGAIFOSO_EXTRA_ARGS holds redis://:***@"),
     ({"RAY_ADDRESS": "ray-head:6379"}, "http(s):// address"),
 ])
 def test_bad_values_are_refused_with_the_variable_named(env, message):
-    with pytest.raises(ValueError, match=message.replace("(", r"\(").replace(")", r"\)")):
+    with pytest.raises(ValueError, match=re.escape(message)) as err:
         SubmitSettings.from_env(env)
+    assert "hunter2" not in str(err.value)
 
 
 def test_flags_override_the_environment_and_extra_args_append():
