@@ -10,7 +10,17 @@
 # has the rest (what each variable does, and going from here to a real cluster).
 name: vgaifoso
 
+# Every service: no Linux capabilities, and no gaining privileges later (setuid binaries, file
+# capabilities). Each one runs as a non-root user of its image (Redis by `user:` below), which needs
+# neither: no chown, no binding ports below 1024, no switching users at start.
+x-hardened: &hardened
+  cap_drop: [ALL]
+  security_opt: ["no-new-privileges:true"]
+
+# Images are pinned by tag. Pin them by digest too (image: name:tag@sha256:...) where your registry
+# is reachable: `docker buildx imagetools inspect redis:7.2.7-alpine` prints it.
 x-vgaifoso: &vgaifoso
+  <<: *hardened
   image: ${VGAIFOSO_IMAGE:-vgaifoso:0.1.0}
   build:
     context: .
@@ -25,7 +35,7 @@ x-ray-node: &ray-node
   <<: *vgaifoso
   # Ray's object store lives in /dev/shm; Docker's default of 64 MB would push it to disk.
   shm_size: ${RAY_SHM_SIZE:-2gb}
-  environment:
+  environment: &ray-env
     # Ray 2.61 runs with token authentication: every node, and every client (the trainer), must
     # hold the same token, or the workers cannot join and the job API refuses the submission.
     RAY_AUTH_TOKEN: ${RAY_AUTH_TOKEN:?set RAY_AUTH_TOKEN in .env (see .env.example)}
@@ -36,9 +46,15 @@ x-ray-node: &ray-node
 
 services:
   redis:
+    <<: *hardened
     image: redis:7.2.7-alpine
+    # The image's entrypoint drops from root to the redis user only when its command is redis-server
+    # itself; this one is `sh -c`, so the user is set here. /data is the redis user's in the image, and
+    # a new volume takes that owner (a volume written by an older, root Redis: chown it to 999 once).
+    user: redis
     # The password comes from the environment (REDIS_PASSWORD below, from .env), expanded by the
-    # container's shell when Redis starts; redis-cli in the healthcheck reads it from REDISCLI_AUTH.
+    # container's shell when Redis starts (Redis then overwrites its argv with its title, so `ps`
+    # shows no password); redis-cli in the healthcheck reads it from REDISCLI_AUTH.
     # noeviction: a full store refuses writes loudly instead of dropping records the learners need.
     # appendfsync always: a record is on disk before Redis acknowledges it (everysec can lose up to
     # 2 s of acknowledged records, even to a crash of Redis alone; see docs/deployment.md).
@@ -66,6 +82,7 @@ services:
     restart: unless-stopped
 
   redis-exporter:
+    <<: *hardened
     image: oliver006/redis_exporter:v1.62.0-alpine
     environment:
       REDIS_ADDR: redis://redis:6379
@@ -82,6 +99,12 @@ services:
 
   ray-head:
     <<: *ray-node
+    environment:
+      <<: *ray-env
+      # The Redis password of the job's --replay URL. The job's driver runs on the head and reads it
+      # here: it never travels with the job (its entrypoint and runtime env are argv and logs), and the
+      # rollout workers get the store from the driver, so the ray-worker nodes do not hold it.
+      VGAIFOSO_REDIS_PASSWORD: ${REDIS_PASSWORD:?set REDIS_PASSWORD in .env (see .env.example)}
     # GCS on 6380, not Ray's default 6379: that is Redis's port, and one address must not mean both.
     # No CPUs by default: the head runs the job's driver, the learners (num_cpus=0) and Ray's own
     # services, and the rollout workers (1 CPU each) go to the ray-worker containers.
@@ -149,10 +172,13 @@ services:
       VGAIFOSO_SEED: ${VGAIFOSO_SEED:-}
       VGAIFOSO_WORKERS: ${VGAIFOSO_WORKERS:-2}
       VGAIFOSO_ENVS_PER_WORKER: ${VGAIFOSO_ENVS_PER_WORKER:-2}
-      VGAIFOSO_REPLAY: redis://:${REDIS_PASSWORD:?set REDIS_PASSWORD in .env (see .env.example)}@redis:6379/0
-      # The exporter runs in the job's driver on the head; 0.0.0.0 there means the compose network
-      # (the port is not published), where Prometheus scrapes ray-head:9400.
-      VGAIFOSO_METRICS_HOST: 0.0.0.0
+      # No password here: the job's driver takes it from the head's VGAIFOSO_REDIS_PASSWORD, so that it
+      # is in no argv or log (this container's, the job's entrypoint, the driver's).
+      VGAIFOSO_REPLAY: redis://redis:6379/0
+      # The exporter runs in the job's driver on the head and binds the head's address on the compose
+      # network (its service name), not every interface; the port is not published. Prometheus
+      # scrapes ray-head:9400.
+      VGAIFOSO_METRICS_HOST: ray-head
       VGAIFOSO_METRICS_PORT: "9400"
       VGAIFOSO_OUT: ${VGAIFOSO_OUT:-/app/runs/compose}
       VGAIFOSO_EXTRA_ARGS: ${VGAIFOSO_EXTRA_ARGS:-}
@@ -176,6 +202,7 @@ services:
     restart: "no"
 
   prometheus:
+    <<: *hardened
     image: prom/prometheus:v2.53.3
     command:
       - --config.file=/etc/prometheus/prometheus.yml
@@ -195,6 +222,7 @@ services:
     restart: unless-stopped
 
   grafana:
+    <<: *hardened
     image: grafana/grafana:11.3.0
     environment:
       GF_SECURITY_ADMIN_USER: ${GRAFANA_ADMIN_USER:-admin}

@@ -291,12 +291,17 @@ def required_password_problems(where: str, text: str, env: dict[str, str]) -> li
     return [f"{where}: --requirepass {value} is not taken from a required variable (${{NAME:?...}})"]
 
 
+PASSWORD_VARS = ("REDIS_PASSWORD", "VGAIFOSO_REDIS_PASSWORD")
+"""Where a client finds the password of a URL without one: redis_exporter's, and `vgaifoso train`'s."""
+
+
 def url_problems(where: str, url: str, env: dict[str, str] | None) -> list[str]:
-    """A Redis URL must carry its password (a variable, never a literal), or sit beside a REDIS_PASSWORD."""
+    """A Redis URL must carry its password (a variable, never a literal), or its client must find one in
+    a required variable of its environment (`env`: for a URL handed to a Ray job, the head's)."""
     userinfo = url.split("://", 1)[1].split("@", 1)[0] if "@" in url else None
     if userinfo is None:
-        if env is not None and REQUIRED_VAR.match(env.get("REDIS_PASSWORD", "")):
-            return []  # the client takes the password from its REDIS_PASSWORD (redis_exporter does)
+        if env is not None and any(REQUIRED_VAR.match(env.get(name, "")) for name in PASSWORD_VARS):
+            return []
         return [f"{where}: {url} carries no password"]
     password = userinfo.split(":", 1)[1] if ":" in userinfo else ""
     if env is not None and not REQUIRED_VAR.match(password):
@@ -309,14 +314,18 @@ def url_problems(where: str, url: str, env: dict[str, str] | None) -> list[str]:
 def test_redis_requires_a_password_in_every_shipped_configuration():
     problems = []
     for path in compose_files():
-        for name, service in compose_services(path).items():
+        services = compose_services(path)
+        # a job's --replay URL is used by its driver, which runs on the Ray head
+        heads = [environment(s) for s in services.values() if "ray start --head" in " ".join(command_text(s).split())]
+        for name, service in services.items():
             env = environment(service)
             where = f"{path.name}: {name}"
             if is_redis_server(service):
                 problems += required_password_problems(where, command_text(service), env)
             for key, value in env.items():
+                used_by = {**env, **heads[0]} if key == "VGAIFOSO_REPLAY" and heads else env
                 for url in REDIS_URL.findall(value):
-                    problems += url_problems(f"{where}: {key}", url, env)
+                    problems += url_problems(f"{where}: {key}", url, used_by)
             for url in REDIS_URL.findall(command_text(service)):
                 problems += url_problems(f"{where}: command", url, env)
     for path, text in deploy_texts():
@@ -404,6 +413,8 @@ def test_the_configuration_checks_can_fail():
     (url,) = REDIS_URL.findall("VGAIFOSO_REPLAY: redis://:${PW:?set PW in .env}@redis:6379/0")
     assert url.endswith("@redis:6379/0") and not url_problems("x", url, {})
     assert not url_problems("x", "redis://redis:6379", {"REDIS_PASSWORD": "${PW:?set PW}"})
+    assert not url_problems("x", "redis://redis:6379/0", {"VGAIFOSO_REDIS_PASSWORD": "${PW:?set PW}"})
+    assert url_problems("x", "redis://redis:6379/0", {"VGAIFOSO_REDIS_PASSWORD": "${PW:-dev}"})
     assert url_problems("x", "redis://:secret@host:6379/0", None)
     assert not url_problems("x", "redis://:$(REDIS_PASSWORD)@host:6379/0", None)
     assert [published_host_ip(p) for p in ("8080:80", "80", "0.0.0.0:80:80", "127.0.0.1:${P:-1}:80")] == \

@@ -17,11 +17,11 @@ metadata:
     app.kubernetes.io/name: vgaifoso
 spec:
   # Absolute paths: the job runs without an uploaded working dir, from the image's checkout in /app.
-  # The exporter binds 0.0.0.0 inside the head pod; only the cluster network reaches port 9400
-  # (podmonitor.yaml scrapes it), no Service exposes it outside.
+  # The exporter binds the head pod's own address (VGAIFOSO_POD_IP below; the job's shell expands it
+  # on the head), on the cluster network, where podmonitor.yaml scrapes port 9400; no Service exposes it.
   entrypoint: >-
     vgaifoso train --config /app/configs/main.toml --algo vgaifo-so --env InvertedPendulum-v5
-    --workers 4 --envs-per-worker 2 --metrics-host 0.0.0.0 --metrics-port 9400
+    --workers 4 --envs-per-worker 2 --metrics-host "$VGAIFOSO_POD_IP" --metrics-port 9400
     --out /app/runs/vgaifoso-train
   runtimeEnvYAML: |
     env_vars:
@@ -57,10 +57,16 @@ spec:
           containers:
             - name: ray-head
               image: registry.example.com/vgaifoso:0.1.0
+              securityContext:
+                allowPrivilegeEscalation: false
+                capabilities: {drop: [ALL]}
               env:
                 # Ray's metrics port (8080) answers without the token, for podmonitor.yaml; it is
                 # reachable inside the cluster network only (no Service exposes it).
                 - {name: RAY_AUTH_SKIP_METRICS, value: "1"}
+                # The address the exporter binds (the entrypoint's --metrics-host).
+                - name: VGAIFOSO_POD_IP
+                  valueFrom: {fieldRef: {fieldPath: status.podIP}}
               ports:
                 - {name: gcs-server, containerPort: 6379}
                 - {name: dashboard, containerPort: 8265}
@@ -100,6 +106,9 @@ spec:
             containers:
               - name: ray-worker
                 image: registry.example.com/vgaifoso:0.1.0
+                securityContext:
+                  allowPrivilegeEscalation: false
+                  capabilities: {drop: [ALL]}
                 env:
                   - {name: RAY_AUTH_SKIP_METRICS, value: "1"}
                 ports:

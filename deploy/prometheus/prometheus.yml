@@ -11,8 +11,8 @@ global:
 
 scrape_configs:
   # The coordinator's exporter (services/metrics.py). It lives in the job's driver, which `ray job
-  # submit` runs on the head node, bound to 0.0.0.0:9400 inside the compose network only (the port
-  # is not published on the host). It answers while a training job runs; `up` is 0 between jobs.
+  # submit` runs on the head node, bound to the head's compose-network address, ray-head:9400 (the
+  # port is not published on the host). It answers while a training job runs; `up` is 0 between jobs.
   - job_name: vgaifoso
     static_configs:
       - targets: ["ray-head:9400"]

@@ -6,8 +6,9 @@
 #
 #   ray up deploy/ray/cluster.yaml              # start (from a machine with this repo and the same Ray)
 #   ray dashboard deploy/ray/cluster.yaml       # forwards the head's 8265 to 127.0.0.1:8265 over SSH
-#   RAY_ADDRESS=http://127.0.0.1:8265 VGAIFOSO_METRICS_HOST=0.0.0.0 VGAIFOSO_METRICS_PORT=9400 \
+#   RAY_ADDRESS=http://127.0.0.1:8265 VGAIFOSO_METRICS_HOST=HEAD_PRIVATE_IP VGAIFOSO_METRICS_PORT=9400 \
 #     python -m services.submit                 # the same submission the compose trainer makes
+# (HEAD_PRIVATE_IP: the head's address on the private network Prometheus scrapes from, never 0.0.0.0.)
 #   ray down deploy/ray/cluster.yaml
 # Ray 2.61 authenticates with a token: `ray up` ships this machine's (~/.ray/auth_token, made if
 # missing) to every node, and `ray job submit`/services.submit here send the same one.

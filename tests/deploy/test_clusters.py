@@ -65,8 +65,11 @@ def test_rayjob_entrypoint_is_a_train_command_the_cli_accepts(rayjob):
     assert argv[:2] == ["vgaifoso", "train"]
     args = cli.build_parser().parse_args(argv[1:])
     assert args.config.startswith("/app/") and args.out.startswith("/app/runs/"), "no uploaded working dir"
-    assert args.metrics_host == "0.0.0.0"
     head = rayjob["spec"]["rayClusterSpec"]["headGroupSpec"]["template"]["spec"]["containers"][0]
+    # the pod's own address, not every interface: the job's shell expands it from the downward API
+    assert args.metrics_host == "$VGAIFOSO_POD_IP"
+    (pod_ip,) = [e for e in head["env"] if e["name"] == "VGAIFOSO_POD_IP"]
+    assert pod_ip["valueFrom"]["fieldRef"]["fieldPath"] == "status.podIP"
     ports = {p["name"]: p["containerPort"] for p in head["ports"]}
     assert ports["vgaifoso-metrics"] == args.metrics_port and ports["metrics"] == 8080
     workers = rayjob["spec"]["rayClusterSpec"]["workerGroupSpecs"]
@@ -89,6 +92,7 @@ def test_rayjob_pods_share_the_image_and_have_shared_memory(rayjob):
         (volume,) = [v for v in pod["volumes"] if v["name"] == shm[0]["name"]]
         assert volume["emptyDir"]["medium"] == "Memory"
         assert pod["securityContext"]["runAsNonRoot"] is True
+        assert container["securityContext"] == {"allowPrivilegeEscalation": False, "capabilities": {"drop": ["ALL"]}}
         assert container["resources"]["requests"] == container["resources"]["limits"]
         env = {e["name"]: e.get("value") for e in container.get("env", [])}
         assert env.get("RAY_AUTH_SKIP_METRICS") == "1", f"{name}: the PodMonitor scrapes Ray's metrics tokenless"

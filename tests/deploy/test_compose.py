@@ -166,8 +166,14 @@ def test_trainer_submits_a_train_command_the_cli_accepts(services, capsys):
     train = command[command.index("--") + 1:]
     assert train[:2] == ["vgaifoso", "train"]
     args = cli.build_parser().parse_args(train[1:])
-    assert args.replay == f"redis://:{SECRETS['REDIS_PASSWORD']}@redis:6379/0"
-    assert (args.metrics_host, args.metrics_port) == ("0.0.0.0", 9400)
+    # the password is in no command line: the driver, on the head, reads it from the head's environment
+    assert args.replay == "redis://redis:6379/0" and SECRETS["REDIS_PASSWORD"] not in " ".join(command)
+    assert services["ray-head"]["environment"]["VGAIFOSO_REDIS_PASSWORD"] == SECRETS["REDIS_PASSWORD"]
+    assert cli.replay_url(args.replay, None, services["ray-head"]["environment"]) == \
+        f"redis://:{SECRETS['REDIS_PASSWORD']}@redis:6379/0"
+    assert "VGAIFOSO_REDIS_PASSWORD" not in services["ray-worker"]["environment"], "workers get the store from the driver"
+    # the exporter binds the head's compose-network address, not every interface
+    assert (args.metrics_host, args.metrics_port) == ("ray-head", 9400)
     assert (args.algo, args.env, args.config) == ("vgaifo-so", "InvertedPendulum-v5", "configs/main.toml")
     assert args.out.startswith("/app/runs/") and "/app/runs" in {v.split(":")[1] for v in
                                                                    services["ray-head"]["volumes"]}
@@ -175,6 +181,20 @@ def test_trainer_submits_a_train_command_the_cli_accepts(services, capsys):
     assert scrape["vgaifoso"]["static_configs"][0]["targets"] == [f"ray-head:{args.metrics_port}"]
     assert {"ray-head", "ray-worker", "redis"} <= set(trainer["depends_on"])
     assert all(d["condition"] == "service_healthy" for d in trainer["depends_on"].values())
+
+
+def test_every_service_drops_capabilities_and_privilege_gains_and_runs_as_no_root(services):
+    """cap_drop ALL and no-new-privileges on all of them: each runs as its image's non-root user (our
+    image's USER, redis_exporter's, Prometheus's nobody, Grafana's 472), so none needs a capability.
+    Redis runs `sh -c`, which the image's entrypoint does not drop from root for: `user:` does."""
+    for name, svc in services.items():
+        assert svc.get("cap_drop") == ["ALL"], name
+        assert "no-new-privileges:true" in svc.get("security_opt", []), name
+        assert str(svc.get("user", "")) not in ("root", "0", "0:0"), name
+    assert services["redis"]["user"] == "redis" and services["redis"]["command"][:2] == ["sh", "-c"]
+    dockerfile = (REPO / "deploy" / "Dockerfile").read_text()
+    users = re.findall(r"^USER\s+(\S+)", dockerfile, re.M)
+    assert users and users[-1] not in ("root", "0"), "our image ends as a non-root user"
 
 
 def test_prometheus_scrapes_the_ports_the_services_serve(services):
