@@ -344,6 +344,10 @@ def main(argv: Sequence[str] | None = None, environ: Mapping[str, str] | None = 
     if args.dry_run:
         print(shlex.join(command))
         return 0
+    if shutil.which(command[0]) is None:  # before waiting minutes for the head
+        print(f"submit: error: --ray {command[0]} is not an executable; give the path of Ray's `ray` command",
+              file=sys.stderr)
+        return 2
     try:
         client = wait_for_job_api(s.address, s.head_timeout_s, _log)
         _log(f"submitting {s.submission_id}: {shlex.join(train_argv(s))}")

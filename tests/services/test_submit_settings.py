@@ -167,3 +167,13 @@ def test_driver_forwards_only_what_the_job_does_not_set(monkeypatch):
     job["runtime_env"]["env_vars"]["MALLOC_MMAP_THRESHOLD_"] = "131072"
     monkeypatch.setenv("RAY_JOB_CONFIG_JSON_ENV_VAR", json.dumps(job))
     assert "MALLOC_MMAP_THRESHOLD_" not in driver_runtime_env()["env_vars"]  # the job's own value stands
+
+
+def test_a_ray_command_that_does_not_exist_is_refused_before_waiting_for_the_head(tmp_path):
+    env = {**os.environ, "RAY_ADDRESS": "http://127.0.0.1:9", "VGAIFOSO_HEAD_TIMEOUT_S": "600"}
+    out = subprocess.run([sys.executable, "-m", "services.submit", "--ray", str(tmp_path / "no-ray")], cwd=REPO,
+                         env=env, capture_output=True, text=True, timeout=60)
+    assert out.returncode == 2 and "Traceback" not in out.stderr
+    assert out.stderr.strip().splitlines()[-1] == f"submit: error: --ray {tmp_path / 'no-ray'} is not an executable; " \
+        "give the path of Ray's `ray` command"
+    assert "waiting for the Ray job API" not in out.stderr
