@@ -52,6 +52,7 @@ import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field, fields, replace
 
+from vgaifoso_core.config import RANGES
 from vgaifoso_core.inputs import PASSWORD_ENV, redacted, redis_url
 
 from .actors import FORWARDED_ENV
@@ -139,12 +140,15 @@ class SubmitSettings:
     env_vars: Mapping[str, str] = field(default_factory=lambda: dict(RENDER_ENV_DEFAULTS))
 
     def __post_init__(self) -> None:
+        steps, seed = RANGES["total_steps"], RANGES["seed"]  # the config keys these set
         ranges = (("VGAIFOSO_WORKERS", self.workers, 1, 4096), ("VGAIFOSO_ENVS_PER_WORKER", self.envs_per_worker, 1, 4096),
-                  ("VGAIFOSO_METRICS_PORT", self.metrics_port, 0, 65535), ("VGAIFOSO_TOTAL_STEPS", self.total_steps, 1, None),
-                  ("VGAIFOSO_SEED", self.seed, 0, 2**32 - 1), ("VGAIFOSO_HEAD_TIMEOUT_S", self.head_timeout_s, 1e-3, 1e7))
+                  ("VGAIFOSO_METRICS_PORT", self.metrics_port, 0, 65535),
+                  ("VGAIFOSO_TOTAL_STEPS", self.total_steps, int(steps.lo), int(steps.hi)),
+                  ("VGAIFOSO_SEED", self.seed, int(seed.lo), int(seed.hi)),
+                  ("VGAIFOSO_HEAD_TIMEOUT_S", self.head_timeout_s, 0.001, 1e7))
         for name, value, lo, hi in ranges:
-            if value is not None and not (math.isfinite(value) and lo <= value and (hi is None or value <= hi)):
-                raise ValueError(f"{name}={value!r} is out of range: use {lo} to {hi if hi is not None else 'any'}")
+            if value is not None and not (math.isfinite(value) and lo <= value <= hi):
+                raise ValueError(f"{name}={value!r} is out of range: use {lo} to {hi}")
         if self.replay is not None:
             parts = redis_url("VGAIFOSO_REPLAY", self.replay)
             if parts.password is not None:

@@ -23,7 +23,7 @@ from .config import ConfigError, EnvConfig, TrainConfig
 from .demos import (DemoError, StatesPurpose, check_demos_target, frames_sha256, load_demo_video, load_expert_states,
                     save_demos, states_path_for)
 from .divergence import TrainingDiverged
-from .inputs import SEED, UsageError, config_integer, integer, real
+from .inputs import UsageError, config_integer, integer, real
 from .paths import REPO_ROOT, cache_dir, cache_entry_lock, safe_name
 from .run_lock import hold_run_lock
 from .sweep_spec import RUN_FILE, run_engine
@@ -102,6 +102,7 @@ def cmd_demos_record(args: argparse.Namespace) -> int:
     cfg = _with_overrides(_load_config(args.config), args)
     if args.frame_size is not None:  # through TrainConfig, so that the size is checked like a config's
         cfg = replace(cfg, env=replace(cfg.env, frame_height=args.frame_size, frame_width=args.frame_size))
+    safe_name(cfg.env.id, "env id")  # it names the expert's folder: no path in it
     make_env(cfg.env).close()  # an unknown env id fails here, before the expert is loaded
     path = record_to_file(cfg.env, args.episodes, out, args.seed, overwrite=args.overwrite)
     video = load_demo_video(path, expect=cfg.env)
@@ -134,6 +135,8 @@ def default_demos(env_cfg: EnvConfig) -> Path:
 
 EPISODES = integer(1, 100_000)
 """--episodes of the commands that play episodes."""
+SEED = config_integer("seed")
+"""--seed of every command: the config key's range (numpy's 32 bits)."""
 
 CHECKPOINT_KEYS = ("config", "iteration", "wall_time_s", "engine")  # what `ImitationTrainer.restore` reads
 

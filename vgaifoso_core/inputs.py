@@ -17,10 +17,6 @@ from pathlib import Path
 from typing import NoReturn
 from urllib.parse import SplitResult, urlsplit
 
-SEED_MAX = 2**32 - 1
-"""numpy's seeds are 32-bit."""
-
-
 class UsageError(ValueError):
     """Input that no command can use; the message names the flag and the fix."""
 
@@ -83,7 +79,6 @@ def config_integer(key: str) -> Callable[[str], int]:
     return integer(int(rng.lo), int(rng.hi))
 
 
-SEED = integer(0, SEED_MAX)
 
 
 def port_or_zero(text: str) -> int:
