@@ -256,7 +256,8 @@ def wait_for_job_api(address: str, timeout_s: float, log: Callable[[str], None],
         if waited >= timeout_s:
             raise SubmitError(f"the Ray job API at {address} did not answer within {timeout_s:.0f}s: is the head "
                               f"running, with its dashboard bound to an address reachable from here "
-                              f"(ray start --head --dashboard-host 0.0.0.0)? RAY_ADDRESS must be http://HOST:PORT "
+                              f"(ray start --head --dashboard-host with the head's private address, or an SSH tunnel to its "
+                              f"loopback: the job API runs any command it is sent)? RAY_ADDRESS must be http://HOST:PORT "
                               f"of the dashboard (8265 by default)")
         if waited - last_report >= report_every_s:
             log(f"waiting for the Ray job API at {address} ({waited:.0f}s of {timeout_s:.0f}s)")

@@ -163,17 +163,17 @@ class RedisStore(ReplayStore):
                 raise StoreAuthError(f"Redis at {self.where} refused the credentials: {str(err).rstrip('.')}; "
                                      f"give the server's password (vgaifoso train reads it from "
                                      f"$VGAIFOSO_REDIS_PASSWORD or --replay-password-file)") from None
-            except redis.ResponseError as err:
-                if "DB index is out of range" not in str(err):
-                    raise
-                raise StoreDatabaseError(f"Redis at {self.where} has no database {self.db} (its `databases` "
-                                         "setting is lower; 16 unless changed): use an index the server has, "
-                                         "0 if in doubt") from None
             except OutOfMemoryError as err:
                 raise StoreFullError(
                     f"Redis at {self.where} is out of memory (maxmemory reached, noeviction) during {what}: "
                     f"{err}; lower the replay capacity ({self.capacity} records) or raise maxmemory"
                 ) from None
+            except redis.ResponseError as err:  # after OutOfMemoryError, one of its kind
+                if "DB index is out of range" not in str(err):
+                    raise
+                raise StoreDatabaseError(f"Redis at {self.where} has no database {self.db} (its `databases` "
+                                         "setting is lower; 16 unless changed): use an index the server has, "
+                                         "0 if in doubt") from None
             except (redis.ConnectionError, redis.TimeoutError) as err:
                 last = err
                 if attempt + 1 < self.max_attempts:
