@@ -1,9 +1,10 @@
 """What a user gives on the command line, checked before any work starts.
 
 One owner for the rules every command shares: argparse types for numbers (a range, finite), checks
-for the paths a command writes (`output_folder`, `output_file`), and for a Redis URL (`redis_url`). A failure is a UsageError (or argparse's own error) naming the flag; the
-`vgaifoso` entry point prints it as one line and exits 2. Config keys have their ranges in config.py
-(`RANGES`); flags that set a config key take that key's range from there.
+for the paths a command writes (`output_folder`, `output_file`) and for a Redis URL (`redis_url`),
+and telling a pickle stream from a damaged file. A failure is a UsageError (or argparse's own error)
+naming the flag; the `vgaifoso` entry point prints it as one line and exits 2. Config keys have
+their ranges in config.py (`RANGES`); flags that set a config key take that key's range from there.
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import NoReturn
 from urllib.parse import SplitResult, urlsplit
+
 
 class UsageError(ValueError):
     """Input that no command can use; the message names the flag and the fix."""
