@@ -83,6 +83,8 @@ def cmd_train(args: argparse.Namespace) -> int:
     cfg = core_cli.resolve_config(args)
     if args.out and not args.resume:
         inputs.output_folder("--out", args.out)
+    if not args.serial:
+        inputs.ray_address("--address" if args.address else "$RAY_ADDRESS", args.address or os.environ.get("RAY_ADDRESS"))
     if replay:
         check_replay(replay, run_id, cfg)
     exporter = MetricsExporter(run=run_id, algo=cfg.algo, env=cfg.env.id)

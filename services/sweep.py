@@ -394,6 +394,8 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         except gym.error.Error as exc:
             raise SpecError(f"sweep spec {args.spec}: env {env!r} is not a Gymnasium env id ({exc})") from None
     address = args.address or os.environ.get("RAY_ADDRESS") or None
+    if not args.serial:
+        inputs.ray_address("--address" if args.address else "$RAY_ADDRESS", address)
     jobs = run_sweep(spec, serial=args.serial, address=address, parallel=args.parallel, dry_run=args.dry_run)
     return 1 if any(j.outcome == "failed" for j in jobs) else 0
 

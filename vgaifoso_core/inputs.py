@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import math
 import os
+import socket
 import sys
 from collections.abc import Callable
 from pathlib import Path
@@ -189,3 +190,21 @@ def redis_url(flag: str, url: str) -> SplitResult:
     if parts.query or parts.fragment:
         raise UsageError(f"{flag} {shown}: takes no ?query or #fragment; use {form}")
     return parts
+
+
+def ray_address(flag: str, address: str | None) -> None:
+    """A Ray cluster to join answers on its host:port before Ray is asked to join it: `ray.init`
+    retries an address nothing listens on for minutes, printing a warning every few seconds.
+    None, "auto" and "local" are Ray's own choices and are left to it."""
+    if address in (None, "", "auto", "local"):
+        return
+    target = address.split("://", 1)[1] if "://" in address else address
+    host, sep, port = target.split("/", 1)[0].rpartition(":")
+    host = host.strip("[]")
+    if not sep or not host or not (port.isascii() and port.isdigit()) or not 1 <= int(port) <= 65535:
+        raise UsageError(f"{flag} {address}: not a host:port address (e.g. 10.0.0.5:6379, or ray://host:10001)")
+    try:
+        socket.create_connection((host, int(port)), timeout=5).close()
+    except OSError as exc:
+        raise UsageError(f"{flag} {address}: nothing answers there ({exc.strerror or exc}); start the head with "
+                         f"`ray start --head`, correct the address, or leave {flag} out for a local Ray") from None

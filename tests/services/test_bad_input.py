@@ -310,6 +310,10 @@ def redis_db(index: str) -> Callable[[Bench], dict[str, str]]:
     return prepare
 
 
+def port_free(b: Bench) -> dict[str, str]:
+    return {"port": str(free_port())}
+
+
 def port_in_use(b: Bench) -> dict[str, str]:
     sock = socket.socket()
     sock.bind(("127.0.0.1", 0))
@@ -472,6 +476,10 @@ CASES = [
     Case("redis-password-file-missing", nothing,
          RAY_TRAIN + ("--replay", "redis://127.0.0.1:1/0", "--replay-password-file", "{tmp}/absent"),
          ("--replay-password-file", "cannot be read")),
+    Case("ray-address-nothing-listens", port_free, swap(RAY_TRAIN, address="127.0.0.1:{port}"),
+         ("--address 127.0.0.1:", "nothing answers there", "leave --address out for a local Ray")),
+    Case("ray-address-not-host-port", nothing, swap(RAY_TRAIN, address="ray-head"),
+         ("--address ray-head: not a host:port address",)),
     Case("redis-password-file-alone", nothing, RAY_TRAIN + ("--replay-password-file", "{config}"),
          ("--replay-password-file is the password of a --replay URL",)),
 ]
