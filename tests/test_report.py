@@ -414,3 +414,25 @@ def test_an_overview_cell_is_the_default_at_ten_demos_with_the_largest_budget():
     half = T975[1] * np.std([0.9, 0.7], ddof=1) / math.sqrt(2)
     assert cell_text(cell, "Swimmer-v5", "gaifo") == f"0.800 [{0.8 - half:.3f}, {0.8 + half:.3f}] · 2 seeds · 1M (poster 0.97)"
     assert cell_text(None, "Swimmer-v5", "control-constant") == "no archived run"
+
+
+def _refuse_constant(name: str) -> float:
+    raise ValueError(f"{name} is not JSON")
+
+
+def test_json_written_holds_no_nan_and_reads_back_as_nan(tmp_path):
+    """What the trainer and the archive write (strict_json.dumps) parses under a strict reader, with
+    non-finite numbers as null, and the report's reader turns those nulls back into nan."""
+    from vgaifoso_core import strict_json
+    from vgaifoso_core.report import read_jsonl
+
+    row = {"iteration": 2, "loss": math.nan, "kl": np.float32("inf"), "returns": [1.5, -math.inf], "ok": 0.25}
+    assert json.dumps({"loss": math.nan}) == "{\"loss\": NaN}"  # the default writer: what strict readers refuse
+    text = strict_json.dumps(row)
+    parsed = json.loads(text, parse_constant=_refuse_constant)
+    assert parsed == {"iteration": 2, "loss": None, "kl": None, "returns": [1.5, None], "ok": 0.25}
+    (tmp_path / "metrics.jsonl").write_text(text + "\n")
+    (back,) = read_jsonl(tmp_path / "metrics.jsonl")
+    assert math.isnan(back["loss"]) and math.isnan(back["kl"]) and back["ok"] == 0.25 and back["iteration"] == 2
+    with pytest.raises(TypeError):
+        strict_json.dumps({"not json": object()})  # anything else JSON cannot hold still fails loudly

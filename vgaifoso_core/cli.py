@@ -16,11 +16,14 @@ from dataclasses import replace
 from pathlib import Path
 
 from . import config as config_mod
+from . import inputs
+from .strict_json import dumps as json_line
 from .checkpoint import CheckpointError
 from .config import ConfigError, EnvConfig, TrainConfig
-from .demos import (DemoError, StatesPurpose, check_demo_path, frames_sha256, load_demo_video, load_expert_states,
+from .demos import (DemoError, StatesPurpose, check_demos_target, frames_sha256, load_demo_video, load_expert_states,
                     save_demos, states_path_for)
 from .divergence import TrainingDiverged
+from .inputs import UsageError, config_integer, integer, real
 from .minari_demos import DEFAULT_TOLERANCE  # Minari itself is imported only by the commands that use it
 from .paths import REPO_ROOT, cache_dir, cache_entry_lock, safe_name
 from .run_lock import hold_run_lock
@@ -60,11 +63,11 @@ def cmd_expert_train(args: argparse.Namespace) -> int:
     preset = EXPERT_CONFIGS / f"{safe_name(args.env, 'env id')}.toml"
     base = config_mod.load_toml(preset) if preset.is_file() and not args.config else None
     cfg = _with_overrides(_load_config(args.config, base), args)
+    out = inputs.output_folder("--out", args.out) if args.out else expert_path(cfg.env.id)
     make_env(cfg.env).close()  # an unknown env id fails here, before anything is written
-    out = Path(args.out) if args.out else expert_path(cfg.env.id)
     _log(f"training a {cfg.expert_algo.upper()} expert for {cfg.env.id}: {cfg.total_steps} steps, seed {cfg.seed} -> {out}")
     meta = train_expert(cfg, out, log=_log)
-    print(json.dumps({k: meta[k] for k in ("env", "mean_return", "std_return", "training_steps", "wall_time_s")}))
+    print(json_line({k: meta[k] for k in ("env", "mean_return", "std_return", "training_steps", "wall_time_s")}))
     return 0
 
 
@@ -75,7 +78,7 @@ def cmd_expert_eval(args: argparse.Namespace) -> int:
     result = evaluate_expert(expert, args.episodes, seed=args.seed)
     out = {"env": args.env, "mean_return": result.mean_return, "std_return": result.std_return,
            "episodes": args.episodes}
-    print(json.dumps(out) if args.json else f"{args.env}: mean return {result.mean_return:.1f} +- {result.std_return:.1f} "
+    print(json_line(out) if args.json else f"{args.env}: mean return {result.mean_return:.1f} +- {result.std_return:.1f} "
           f"over {args.episodes} episodes")
     return 0
 
@@ -93,37 +96,40 @@ def record_to_file(env_cfg: EnvConfig, episodes: int, out: Path, seed: int, over
 
 
 def cmd_demos_record(args: argparse.Namespace) -> int:
+    out = _demos_out(args, with_states=True)
     env_cfg = _demos_env(args)
-    path = record_to_file(env_cfg, args.episodes, Path(args.out), args.seed, overwrite=args.overwrite)
+    path = record_to_file(env_cfg, args.episodes, out, args.seed, overwrite=args.overwrite)
     video = load_demo_video(path, expect=env_cfg)
-    print(json.dumps({"video": str(path), "expert_states": str(states_path_for(path)),
+    print(json_line({"video": str(path), "expert_states": str(states_path_for(path)),
                       "episodes": video.num_episodes, "mean_return": video.mean_return, "frames": video.num_frames}))
     return 0
 
 
+def _demos_out(args: argparse.Namespace, with_states: bool) -> Path:
+    """The demos commands' --out, checked before anything is read or rendered."""
+    out = inputs.output_file("--out", args.out, suffix=".npz")
+    return check_demos_target(out, args.overwrite, with_states=with_states, env_id=args.env)
+
+
 def _demos_env(args: argparse.Namespace) -> EnvConfig:
-    """The env and frame setup demos are made for: --config's [env], --env and --frame-size."""
+    """The env and frame setup demos are made for (--config's [env], --env, --frame-size), checked as a
+    config's (the frame size through TrainConfig), and the env made once: an unknown id fails here,
+    before any expert, dataset or video is read."""
+    from .envs import make_env
+
     cfg = _with_overrides(_load_config(args.config), args)
-    return replace(cfg.env, frame_height=args.frame_size or cfg.env.frame_height,
-                   frame_width=args.frame_size or cfg.env.frame_width)
-
-
-def _check_tolerance(value: float) -> None:
-    if not value >= 0:
-        raise ValueError(f"--tolerance {value}: the largest accepted drift is 0 or more")
+    if args.frame_size is not None:
+        cfg = replace(cfg, env=replace(cfg.env, frame_height=args.frame_size, frame_width=args.frame_size))
+    safe_name(cfg.env.id, "env id")  # it names the expert's folder: no path in it
+    make_env(cfg.env).close()
+    return cfg.env
 
 
 def cmd_demos_from_minari(args: argparse.Namespace) -> int:
-    from .envs import make_env
     from .minari_demos import exported_record, open_dataset, rebuild_dataset, video_from_export
 
-    _check_tolerance(args.tolerance)
-    if args.episodes is not None and args.episodes < 1:
-        raise ValueError(f"--episodes {args.episodes}: take at least 1 episode (or drop it: all)")
-    out = Path(args.out)
+    out = _demos_out(args, with_states=True)
     env_cfg = _demos_env(args)
-    check_demo_path(out, env_cfg.id, overwrite=args.overwrite)  # cheap checks before the dataset is read
-    make_env(env_cfg).close()
     dataset = open_dataset(args.dataset)
     if exported_record(dataset) is not None:  # frames already: our own video demos, written by to-minari
         video = video_from_export(dataset, args.dataset)
@@ -133,7 +139,7 @@ def cmd_demos_from_minari(args: argparse.Namespace) -> int:
         save_demos(out, video, overwrite=args.overwrite)
         load_demo_video(out, expect=replace(env_cfg, frame_height=video.frame_height, frame_width=video.frame_width,
                                             frame_stack=video.frame_stack))
-        print(json.dumps({"video": str(out), "expert_states": None, "episodes": video.num_episodes,
+        print(json_line({"video": str(out), "expert_states": None, "episodes": video.num_episodes,
                           "mean_return": video.mean_return, "frames": video.num_frames, "rebuilt": False}))
         return 0
     _log(f"rebuilding {args.dataset} in {env_cfg.id} and filming it at {env_cfg.frame_height}x{env_cfg.frame_width} -> {out}")
@@ -141,7 +147,7 @@ def cmd_demos_from_minari(args: argparse.Namespace) -> int:
                               drop_drifting=args.drop_drifting, episodes=args.episodes, log=_log)
     save_demos(out, rebuilt.video, rebuilt.states, overwrite=args.overwrite)
     video = load_demo_video(out, expect=env_cfg)
-    print(json.dumps({"video": str(out), "expert_states": str(states_path_for(out)), "episodes": video.num_episodes,
+    print(json_line({"video": str(out), "expert_states": str(states_path_for(out)), "episodes": video.num_episodes,
                       "mean_return": video.mean_return, "frames": video.num_frames, "rebuilt": True,
                       "max_drift": max(c.max_drift for c in rebuilt.checks), "tolerance": args.tolerance,
                       "checks": [c.as_dict() for c in rebuilt.checks],
@@ -158,7 +164,7 @@ def cmd_demos_to_minari(args: argparse.Namespace) -> int:
     video = load_demo_video(Path(args.demos))
     export_minari(video, out, args.dataset_id)
     dataset = open_dataset(str(out))
-    print(json.dumps({"dataset": str(out), "dataset_id": dataset.id, "episodes": dataset.total_episodes,
+    print(json_line({"dataset": str(out), "dataset_id": dataset.id, "episodes": dataset.total_episodes,
                       "steps": dataset.total_steps, "frames": video.num_frames, "actions": "missing (NaN)"}))
     return 0
 
@@ -175,9 +181,8 @@ def cmd_demos_import(args: argparse.Namespace) -> int:
 
     from .video_import import VIEWPOINT_WARNING, check_video_paths, import_videos, viewpoint_sheet
 
-    out = Path(args.out)
+    out = _demos_out(args, with_states=False)
     env_cfg = _demos_env(args)
-    check_demo_path(out, env_cfg.id, with_states=False, overwrite=args.overwrite)
     sheet = out.with_name(out.name[:-4] + ".viewpoint.png")
     paths = [Path(v) for v in args.videos]
     check_video_paths(paths)
@@ -187,7 +192,7 @@ def cmd_demos_import(args: argparse.Namespace) -> int:
     save_demos(out, video, overwrite=args.overwrite)
     imageio.imwrite(sheet, viewpoint_sheet(video, env_cfg))
     _log(VIEWPOINT_WARNING.format(env=env_cfg.id, sheet=sheet))
-    print(json.dumps({"video": str(out), "viewpoint": str(sheet), "episodes": video.num_episodes,
+    print(json_line({"video": str(out), "viewpoint": str(sheet), "episodes": video.num_episodes,
                       "episode_lengths": list(video.episode_lengths), "frames": video.num_frames,
                       "mean_return": video.mean_return}))
     return 0
@@ -214,6 +219,11 @@ def default_demos(env_cfg: EnvConfig) -> Path:
 
 # -- train / eval --------------------------------------------------------------------------------
 
+
+EPISODES = integer(1, 100_000)
+"""--episodes of the commands that play episodes."""
+SEED = config_integer("seed")
+"""--seed of every command: the config key's range (numpy's 32 bits)."""
 
 CHECKPOINT_KEYS = ("config", "iteration", "wall_time_s", "engine")  # what `ImitationTrainer.restore` reads
 
@@ -260,9 +270,10 @@ def cmd_train(args: argparse.Namespace, engine_factory=None, listeners=None, eng
             raise _not_a_run(out)
     else:
         new_cfg = _with_overrides(_load_config(args.config), args)
-        make_env(new_cfg.env).close()
         out = Path(args.out) if args.out else \
             REPO_ROOT / "runs" / f"{new_cfg.algo}-{new_cfg.env.id}-s{new_cfg.seed}-{time.strftime('%Y%m%d-%H%M%S')}"
+        inputs.output_folder("--out", out)
+        make_env(new_cfg.env).close()
     with hold_run_lock(out):
         return _train(args, out, new_cfg, engine_factory, listeners, engine_kind)
 
@@ -330,7 +341,7 @@ def _train(args: argparse.Namespace, out: Path, new_cfg: TrainConfig | None, eng
     video = side_by_side_video(out, trainer.demo, trainer.acting.deterministic_action, cfg.env)
     _log(f"done: normalized return {summary.get('normalized_return', float('nan')):.3f} after {summary['env_steps']} env steps "
          f"in {summary['wall_time_s']:.0f}s; curve {curve}; video {video}; metrics {out / 'metrics.jsonl'}")
-    print(json.dumps({**summary, "run_dir": str(out), "learning_curve": str(curve), "video": str(video)}))
+    print(json_line({**summary, "run_dir": str(out), "learning_curve": str(curve), "video": str(video)}))
     return 0
 
 
@@ -339,8 +350,6 @@ def cmd_eval(args: argparse.Namespace) -> int:
     from .returns import normalized_return
     from .trainer import SUMMARY_FILE, load_run_policy
 
-    if args.noise_scale < 0:
-        raise ValueError(f"--noise-scale {args.noise_scale}: the scale is 0 or more (0: the mean action)")
     if args.sampled and args.noise_scale not in (0.0, 1.0):
         raise ValueError(f"--noise-scale {args.noise_scale} with --sampled (scale 1): give one of them")
     noise_scale = 1.0 if args.sampled else args.noise_scale
@@ -355,7 +364,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
     if noise_scale > 0:
         import torch
 
-        generator = torch.Generator().manual_seed(args.seed)
+        generator = torch.Generator().manual_seed(777 if args.seed is None else args.seed)
         act = lambda state: policy.noisy_action(state, noise_scale, generator)  # noqa: E731
     if args.held_out:
         result = held_out_evaluation(act, cfg.env, args.episodes)
@@ -363,7 +372,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
         summary = json.loads(summary_path.read_text())
         summary[FINAL_EVAL_KEY] = final
         tmp = summary_path.with_suffix(".tmp")
-        tmp.write_text(json.dumps(summary, indent=2) + "\n")
+        tmp.write_text(json_line(summary, indent=2) + "\n")
         tmp.replace(summary_path)
         _log(f"recorded as the run's held-out final evaluation in {summary_path}")
     else:
@@ -373,7 +382,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
            "mean_length": result.mean_length, "env_steps": int(tree["env_steps"]),
            "algo": cfg.algo, "env": cfg.env.id, "episodes": args.episodes, "held_out": args.held_out,
            "actions": "deterministic" if noise_scale == 0 else "sampled", "noise_scale": noise_scale}
-    print(json.dumps(out) if args.json else " ".join(f"{k}={v}" for k, v in out.items()))
+    print(json_line(out) if args.json else " ".join(f"{k}={v}" for k, v in out.items()))
     return 0
 
 
@@ -386,17 +395,17 @@ def cmd_report(args: argparse.Namespace) -> int:
 
         if len(args.run_dirs) != 1:
             raise ValueError("--overview draws from one results folder (the one holding the report folders)")
-        out = make_overview(args.run_dirs[0], Path(args.out), target=args.target)
+        out = make_overview(args.run_dirs[0], inputs.output_folder("--out", args.out), target=args.target)
         _log(f"overview of the archives under {args.run_dirs[0]}: {out}")
-        print(json.dumps({"overview": str(out)}))
+        print(json_line({"overview": str(out)}))
         return 0
-    report = make_report(args.run_dirs, Path(args.out), target=args.target, drop_archived=args.drop_archived)
+    report = make_report(args.run_dirs, inputs.output_folder("--out", args.out), target=args.target, drop_archived=args.drop_archived)
     for note in report.notes:
         _log(f"note: {note}")
     drawn = [name for name, why in report.figures.items() if why is None]
     _log(f"report of {sum(len(r.series.runs) for r in report.rows)} runs in {report.out_dir}: {report.results.name}, "
          f"{', '.join(drawn) or 'no figures'}")
-    print(json.dumps({"results": str(report.results), "archive": str(report.archive),
+    print(json_line({"results": str(report.results), "archive": str(report.archive),
                       "figures": {k: str(report.out_dir / k) for k in drawn},
                       "not_drawn": {k: v for k, v in report.figures.items() if v is not None}}))
     return 0
@@ -406,21 +415,21 @@ def cmd_report(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="vgaifoso", description=__doc__.splitlines()[0])
+    p = inputs.OneLineParser(prog="vgaifoso", description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="command", required=True)
 
     expert = sub.add_parser("expert", help="train or evaluate demonstrators").add_subparsers(dest="expert_command", required=True)
     et = expert.add_parser("train", help="PPO or SAC on the true reward")
     et.add_argument("--env", required=True)
     et.add_argument("--config", help="TOML config (default: configs/experts/<ENV>.toml when present)")
-    et.add_argument("--total-steps", type=int)
-    et.add_argument("--seed", type=int)
+    et.add_argument("--total-steps", type=config_integer("total_steps"))
+    et.add_argument("--seed", type=SEED)
     et.add_argument("--out", help="expert folder (default: experts/<ENV>)")
     et.set_defaults(func=cmd_expert_train)
     ee = expert.add_parser("eval", help="mean return of a shipped expert")
     ee.add_argument("--env", required=True)
-    ee.add_argument("--episodes", type=int, default=10)
-    ee.add_argument("--seed", type=int, default=1000)
+    ee.add_argument("--episodes", type=EPISODES, default=10)
+    ee.add_argument("--seed", type=SEED, default=1000)
     ee.add_argument("--experts", help="experts folder (default: the shipped experts/)")
     ee.add_argument("--json", action="store_true")
     ee.set_defaults(func=cmd_expert_eval)
@@ -428,11 +437,11 @@ def build_parser() -> argparse.ArgumentParser:
     demos = sub.add_parser("demos", help="record, import and convert video demonstrations").add_subparsers(dest="demos_command", required=True)
     dr = demos.add_parser("record", help="render the shipped expert")
     dr.add_argument("--env", required=True)
-    dr.add_argument("--episodes", type=int, default=DEFAULT_DEMO_EPISODES)
+    dr.add_argument("--episodes", type=EPISODES, default=DEFAULT_DEMO_EPISODES)
     dr.add_argument("--out", required=True, help="video file (.npz); the expert's states go beside it")
     dr.add_argument("--config", help="TOML config whose [env] section sets frame size and camera")
-    dr.add_argument("--frame-size", type=int)
-    dr.add_argument("--seed", type=int, default=2024)
+    dr.add_argument("--frame-size", type=config_integer("env.frame_height"))
+    dr.add_argument("--seed", type=SEED, default=2024)
     dr.add_argument("--overwrite", action="store_true")
     dr.set_defaults(func=cmd_demos_record)
     dm = demos.add_parser("from-minari", help="rebuild a Minari dataset's episodes in MuJoCo and film them")
@@ -440,9 +449,9 @@ def build_parser() -> argparse.ArgumentParser:
     dm.add_argument("--env", required=True, help="the env the dataset was collected on (checked against it)")
     dm.add_argument("--out", required=True, help="video file (.npz); the rebuilt states go beside it")
     dm.add_argument("--config", help="TOML config whose [env] section sets frame size and camera")
-    dm.add_argument("--frame-size", type=int)
-    dm.add_argument("--episodes", type=int, help="only the first N episodes (default: all)")
-    dm.add_argument("--tolerance", type=float, default=DEFAULT_TOLERANCE,
+    dm.add_argument("--frame-size", type=config_integer("env.frame_height"))
+    dm.add_argument("--episodes", type=EPISODES, help="only the first N episodes (default: all)")
+    dm.add_argument("--tolerance", type=real(0.0, 1e6), default=DEFAULT_TOLERANCE,
                     help="largest |rebuilt - stored| observation value accepted (default %(default)g)")
     dm.add_argument("--drop-drifting", action="store_true", help="leave drifting episodes out instead of refusing")
     dm.add_argument("--overwrite", action="store_true")
@@ -461,7 +470,7 @@ def build_parser() -> argparse.ArgumentParser:
     di.add_argument("--episode-starts", metavar="F[,F...]",
                     help="frame indices where episodes start, to split one VIDEO (default: one episode per file)")
     di.add_argument("--config", help="TOML config whose [env] section sets frame size and camera")
-    di.add_argument("--frame-size", type=int)
+    di.add_argument("--frame-size", type=config_integer("env.frame_height"))
     di.add_argument("--overwrite", action="store_true")
     di.set_defaults(func=cmd_demos_import)
 
@@ -470,9 +479,9 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--env")
     tr.add_argument("--demos", help="demo video file (default: recorded from the shipped expert, cached)")
     tr.add_argument("--config", help="TOML config; flags override it")
-    tr.add_argument("--total-steps", type=int)
-    tr.add_argument("--num-demos", type=int)
-    tr.add_argument("--seed", type=int)
+    tr.add_argument("--total-steps", type=config_integer("total_steps"))
+    tr.add_argument("--num-demos", type=config_integer("num_demos"))
+    tr.add_argument("--seed", type=SEED)
     tr.add_argument("--device", choices=("auto", "cpu", "cuda"))
     tr.add_argument("--out", help="run folder (default: runs/<algo>-<env>-s<seed>-<time>)")
     tr.add_argument("--resume", metavar="RUN_DIR",
@@ -481,22 +490,22 @@ def build_parser() -> argparse.ArgumentParser:
 
     ev = sub.add_parser("eval", help="evaluate a run's latest policy on the true reward")
     ev.add_argument("run_dir")
-    ev.add_argument("--episodes", type=int, default=10)
-    ev.add_argument("--seed", type=int, help="first episode's seed (default 777)")
+    ev.add_argument("--episodes", type=EPISODES, default=10)
+    ev.add_argument("--seed", type=SEED, help="first episode's seed (default 777)")
     ev.add_argument("--held-out", action="store_true",
                     help="the mean action on the held-out seeds no training or periodic evaluation uses, recorded in "
                          "the run's summary.json as its final evaluation (for runs made before it was recorded)")
     ev.add_argument("--json", action="store_true")
     ev.add_argument("--sampled", action="store_true",
                     help="sample actions from the policy as in training (default: its mean action, as the trainer evaluates)")
-    ev.add_argument("--noise-scale", type=float, default=0.0, metavar="F",
+    ev.add_argument("--noise-scale", type=real(0.0, 100.0), default=0.0, metavar="F",
                     help="act with the mean plus F times the policy's own noise (0: the mean, 1: as --sampled)")
     ev.set_defaults(func=cmd_eval)
 
     rp = sub.add_parser("report", help="learning curves, demo-count bars, observer error and a results table from run folders")
     rp.add_argument("run_dirs", nargs="+", metavar="RUN_DIR", help="run folders, or folders holding run folders (a sweep's root)")
     rp.add_argument("--out", required=True, help="folder for learning_curves.png, demo_count.png, observer_l2.png, results.md and runs/ (the data)")
-    rp.add_argument("--target", type=float, default=0.95, help="normalized return counted as reaching the expert")
+    rp.add_argument("--target", type=real(0.0, 100.0), default=0.95, help="normalized return counted as reaching the expert")
     rp.add_argument("--overview", action="store_true",
                     help="instead: one table of every task and algorithm (OUT/README.md) from the report archives "
                          "(*/runs/) in the one folder given")
@@ -529,8 +538,12 @@ def main(argv: list[str] | None = None, build=build_parser) -> int:
     args = build().parse_args(argv)
     try:
         return args.func(args)
-    except (ConfigError, DemoError, CheckpointError, FileNotFoundError, ValueError) as exc:
+    except (ConfigError, DemoError, CheckpointError, UsageError, FileNotFoundError, ValueError) as exc:
         print(f"vgaifoso: error: {exc}", file=sys.stderr)
+        return 2
+    except OSError as exc:  # the machine refused (permission, a folder where a file belongs, a full disk)
+        where = f"{exc.filename}: " if exc.filename else ""
+        print(f"vgaifoso: error: {where}{exc.strerror or exc}", file=sys.stderr)
         return 2
     except TrainingDiverged as exc:
         print(f"vgaifoso: error: {exc}", file=sys.stderr)
