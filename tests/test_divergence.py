@@ -10,12 +10,13 @@ import pytest
 import torch
 
 from conftest import assert_same_tree, tiny_config
-from test_trainer import make_trainer
 from vgaifoso_core.checkpoint import load_checkpoint
 from vgaifoso_core.config import PPOConfig
+from vgaifoso_core.demos import StatesPurpose, load_demo_video, load_expert_states
 from vgaifoso_core.discriminator import Discriminator
 from vgaifoso_core.divergence import SKIPPED, NonFiniteUpdate, TrainingDiverged, check_finite, gradient_norm
 from vgaifoso_core.ppo import PPOBatch, PPOLearner
+from vgaifoso_core.trainer import ImitationTrainer
 
 
 def test_check_finite_and_gradient_norm_by_hand():
@@ -69,10 +70,13 @@ def test_a_diverging_learner_stops_the_run_with_the_last_good_checkpoint(learner
                                                                          ip_demos, tmp_path):
     """A learning rate of 1e30 sends the weights to ~1e30 in one Adam step, so the next minibatch's
     loss is inf or NaN: every update of that learner is undone, and after 2 such iterations the run
-    stops with a checkpoint whose weights are all finite."""
-    base = tiny_config("vgaifo-so")
-    trainer = make_trainer("vgaifo-so", ip_demos, tmp_path, max_consecutive_skipped_updates=2, total_steps=4096,
-                           checkpoint_every=100, **{section: replace(getattr(base, section), learning_rate=1e30)})
+    stops with a checkpoint whose weights are all finite. No config accepts that rate (config.RANGES caps
+    learning rates at 1), so it is set past validation, on the built config: the learner diverges for real."""
+    cfg = tiny_config("vgaifo-so", max_consecutive_skipped_updates=2, total_steps=4096, checkpoint_every=100)
+    object.__setattr__(cfg, section, replace(getattr(cfg, section), learning_rate=1e30))  # frozen: on purpose
+    video = load_demo_video(ip_demos, expect=cfg.env)
+    states = load_expert_states(ip_demos, video, StatesPurpose.OBSERVER_ANALYSIS)
+    trainer = ImitationTrainer(cfg, video, states, tmp_path, log=lambda _line: None)
     with pytest.raises(TrainingDiverged, match="2 iterations in a row") as info:
         trainer.run()
     assert "--resume" in str(info.value) and str(tmp_path) in str(info.value)
