@@ -3,8 +3,9 @@ report archives alone.
 
     vgaifoso report docs/results --overview --out docs/results
 
-Each cell is the default config at the poster's demo count (10) with the largest step budget any archive
-holds for it (then the most seeds): its held-out final (mean, 95% interval), seeds and budget, and the
+Each cell is one report's default config at the poster's demo count (10), from the report with the largest
+step budget for it (then the most held-out finals, then the most seeds; runs of different reports are never
+pooled): its held-out final (mean, 95% interval), seeds and budget, and the
 poster's number beside it. Variants and other demo counts stay in their own reports, linked per row.
 """
 
@@ -33,39 +34,51 @@ def _budget(steps: int) -> str:
     return f"{steps / 1e6:g}M" if steps >= 1_000_000 else f"{steps / 1e3:g}k"
 
 
+def _rank(row: TableRow) -> tuple[int, int, int]:
+    """The largest budget, then the most held-out finals, then the most runs."""
+    n = len(row.series.runs)
+    return max(row.series.budgets), n - row.not_held_out, n
+
+
 def pick_cells(rows: Sequence[TableRow]) -> dict[tuple[str, str], TableRow]:
-    """Per (env, algo): the default-config row at the poster's demo count with the largest budget, then
-    the most runs."""
+    """Per (env, algo): the default-config row at the poster's demo count that ranks first (`_rank`).
+    Each row is one report's: runs of different reports (other code, other days) are never pooled."""
     cells: dict[tuple[str, str], TableRow] = {}
     for r in rows:
         s = r.series
         if not s.default_config or s.num_demos != PAPER_NUM_DEMOS or r.final is None:
             continue
         key = (s.env, s.algo)
-        rank = (max(s.budgets), len(s.runs))
-        if key not in cells or rank > (max(cells[key].series.budgets), len(cells[key].series.runs)):
+        if key not in cells or _rank(r) > _rank(cells[key]):
             cells[key] = r
     return cells
 
 
-def cell_text(row: TableRow | None, env: str, algo: str) -> str:
+def cell_text(row: TableRow | None, env: str, algo: str, source: str | None = None) -> str:
     paper = paper_number(env, algo, PAPER_NUM_DEMOS)
     poster = f" (poster {paper.label()})" if paper else ""
     if row is None:
         return f"no archived run{poster}"
     s = row.series
-    parts = [fmt_interval(row.final), f"{len(s.runs)} seed{'s' if len(s.runs) != 1 else ''}",
-             _budget(max(s.budgets))]
+    n, seeds = len(s.runs), len({r.seed for r in s.runs})
+    runs = f"{n} seed{'s' if n != 1 else ''}" if seeds == n else f"{n} runs of {seeds} seeds"
+    parts = [fmt_interval(row.final), runs, _budget(max(s.budgets))]
     if row.not_held_out:
         parts.append(f"‡{row.not_held_out}")
     if row.stopped:
         parts.append(f"stopped at the target {row.stopped}/{len(s.runs)}")
+    if source:
+        parts.append(f"[{source}]({source}/{RESULTS_FILE})")
     return " · ".join(parts) + poster
 
 
-def overview_markdown(rows: Sequence[TableRow], sources: dict[str, list[str]]) -> str:
-    """The table; `sources`: per env, the report folders (relative to the table) whose archives fed it."""
-    cells = pick_cells(rows)
+def overview_markdown(rows: dict[str, list[TableRow]]) -> str:
+    """The table from each report folder's rows (folder name, relative to the table -> its rows)."""
+    source = {id(r): name for name, rs in rows.items() for r in rs}
+    every = [r for rs in rows.values() for r in rs]
+    cells = pick_cells(every)
+    sources = {env: sorted(name for name, rs in rows.items() if any(r.series.env == env for r in rs))
+               for env in {r.series.env for r in every}}
     header = ["task", *COLUMNS, "reports"]
     lines = [
         "# All results",
@@ -86,9 +99,9 @@ def overview_markdown(rows: Sequence[TableRow], sources: dict[str, list[str]]) -
     ]
     for env in TASKS:
         links = ", ".join(f"[{name}]({name}/{RESULTS_FILE})" for name in sources.get(env, [])) or "-"
-        lines.append("| " + " | ".join([env, *(cell_text(cells.get((env, algo)), env, algo) for algo in COLUMNS), links])
-                     + " |")
-    others = sorted({r.series.env for r in rows} - set(TASKS))
+        texts = [cell_text(cells.get((env, algo)), env, algo, source.get(id(cells.get((env, algo))))) for algo in COLUMNS]
+        lines.append("| " + " | ".join([env, *texts, links]) + " |")
+    others = sorted({r.series.env for r in every} - set(TASKS))
     if others:
         lines += ["", f"Archives also hold runs on {', '.join(others)}, which this table does not show."]
     return "\n".join(lines) + "\n"
@@ -101,15 +114,11 @@ def make_overview(root: str | Path, out_dir: str | Path, target: float = 0.95) -
     archives = archives_under(root)
     if not archives:
         raise ValueError(f"{root}: no report archives ({ARCHIVE_DIR}/ folders one level down) to draw from")
-    records, _notes = find_runs(archives)
-    records, _repeated = dedupe_runs(records)
-    rows = [table_row(s, target) for s in group_runs(records)]
-    sources: dict[str, list[str]] = {}
-    for r in records:
-        folder = next(a.parent.name for a in archives if a in r.path.parents)
-        sources.setdefault(r.env, [])
-        if folder not in sources[r.env]:
-            sources[r.env].append(folder)
+    rows: dict[str, list[TableRow]] = {}
+    for archive in archives:
+        records, _notes = find_runs([archive])
+        records, _repeated = dedupe_runs(records)
+        rows[archive.parent.name] = [table_row(s, target) for s in group_runs(records)]
     out = Path(out_dir) / OVERVIEW_FILE
-    out.write_text(overview_markdown(rows, {env: sorted(names) for env, names in sources.items()}))
+    out.write_text(overview_markdown(rows))
     return out
