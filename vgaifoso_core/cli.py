@@ -348,11 +348,12 @@ def _train(args: argparse.Namespace, out: Path, new_cfg: TrainConfig | None, eng
 def cmd_eval(args: argparse.Namespace) -> int:
     from .evaluation import FINAL_EVAL_KEY, held_out_evaluation, held_out_summary, run_episodes
     from .returns import normalized_return
-    from .trainer import SUMMARY_FILE, load_run_policy
+    from .trainer import SUMMARY_FILE, load_run_policy, write_summary
 
     if args.sampled and args.noise_scale not in (0.0, 1.0):
         raise ValueError(f"--noise-scale {args.noise_scale} with --sampled (scale 1): give one of them")
     noise_scale = 1.0 if args.sampled else args.noise_scale
+    seed = 777 if args.seed is None else args.seed
     if args.held_out and (noise_scale > 0 or args.seed is not None):
         raise ValueError("--held-out evaluates the mean action on the held-out seeds: drop --seed, --sampled and --noise-scale")
     summary_path = Path(args.run_dir) / SUMMARY_FILE
@@ -364,19 +365,15 @@ def cmd_eval(args: argparse.Namespace) -> int:
     if noise_scale > 0:
         import torch
 
-        generator = torch.Generator().manual_seed(777 if args.seed is None else args.seed)
+        generator = torch.Generator().manual_seed(seed)
         act = lambda state: policy.noisy_action(state, noise_scale, generator)  # noqa: E731
     if args.held_out:
         result = held_out_evaluation(act, cfg.env, args.episodes)
         final = held_out_summary(result, tree["random_return"], tree["demonstrator_return"])
-        summary = json.loads(summary_path.read_text())
-        summary[FINAL_EVAL_KEY] = final
-        tmp = summary_path.with_suffix(".tmp")
-        tmp.write_text(json_line(summary, indent=2) + "\n")
-        tmp.replace(summary_path)
+        write_summary(Path(args.run_dir), {**json.loads(summary_path.read_text()), FINAL_EVAL_KEY: final})
         _log(f"recorded as the run's held-out final evaluation in {summary_path}")
     else:
-        result = run_episodes(act, cfg.env, args.episodes, seed=777 if args.seed is None else args.seed)
+        result = run_episodes(act, cfg.env, args.episodes, seed=seed)
     out = {"normalized_return": normalized_return(result.mean_return, tree["random_return"], tree["demonstrator_return"]),
            "mean_return": result.mean_return, "std_return": result.std_return,
            "mean_length": result.mean_length, "env_steps": int(tree["env_steps"]),

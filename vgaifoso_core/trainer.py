@@ -176,6 +176,15 @@ def learner_throughput(cfg: TrainConfig, metrics: dict[str, float]) -> dict[str,
     return out
 
 
+def write_summary(run_dir: Path, summary: dict) -> None:
+    """summary.json, the mark of a finished run: written whole beside it and swapped in, so that a
+    reader (a sweep's plan, a report) never sees half of it."""
+    path = Path(run_dir) / SUMMARY_FILE
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(strict_json.dumps(summary, indent=2) + "\n")
+    tmp.replace(path)
+
+
 class ImitationTrainer:
     """Runs one imitation run into `out_dir`: the engine iterates, this loop evaluates, logs,
     checkpoints and stops. `run()` returns the summary it also writes."""
@@ -282,7 +291,7 @@ class ImitationTrainer:
             "demonstrator_return": self.info.demonstrator_return, "random_return": self.info.random_return,
             "num_demos": self.demo.num_episodes, **self.last_eval, FINAL_EVAL_KEY: final_eval,
         }
-        (self.out_dir / SUMMARY_FILE).write_text(strict_json.dumps(summary, indent=2) + "\n")
+        write_summary(self.out_dir, summary)
         return summary
 
     def _check_divergence(self, metrics: dict[str, float]) -> None:
