@@ -3,7 +3,8 @@
 Run folders hold checkpoints and live on the machine that trained them; once that machine is gone,
 a report's figures cannot be redrawn, not even to add one more seed. So `vgaifoso report` also writes
 `DIR/runs/`: per run its config.toml, its summary.json, its metrics rows cut to `ARCHIVED_KEYS`
-(about 70 KB for a 1M-step run) and its seconds per phase (`phase_times.PHASES_FILE`). That folder is a set of run folders like any other:
+(about 70 KB for a 1M-step run) and its seconds per phase (`phase_times.PHASES_FILE`). That folder is a
+set of run folders like any other:
 
     vgaifoso report docs/results/swimmer/runs runs/sweeps/new --out docs/results/swimmer
 
@@ -145,7 +146,8 @@ def write_archive(records: Sequence, out_dir: Path, variants: Mapping[int, str])
             "".join(strict_json.dumps(compact_row(row), separators=(",", ":")) + "\n" for row in record.rows))
         phases = phase_totals(record.rows)  # from the full rows; an archived input has its totals beside it
         if phases:
-            (folder / PHASES_FILE).write_text(json.dumps({k: round_significant(v) for k, v in phases.items()}, indent=1) + "\n")
+            (folder / PHASES_FILE).write_text(strict_json.dumps({k: round_significant(v) for k, v in phases.items()},
+                                                               indent=1) + "\n")
         elif (Path(record.path) / PHASES_FILE).is_file():
             (folder / PHASES_FILE).write_bytes((Path(record.path) / PHASES_FILE).read_bytes())
     old = archive.with_name(ARCHIVE_DIR + ".old")
