@@ -21,6 +21,7 @@ import torch
 from vgaifoso_core.config import TrainConfig
 from vgaifoso_core.demos import DemoVideo, ExpertStates
 from vgaifoso_core.imitation import OBSERVER_ALGOS, ImitatorTransitions, ObserverRole, make_reward_model
+from vgaifoso_core.observer import ObserverReading
 from vgaifoso_core.ppo import PolicyWeights, PPOBatch, PPOLearner
 from vgaifoso_core.replay import iteration_capacity, observer_fifo_capacity
 from vgaifoso_core.seeding import resolve_device, seed_everything
@@ -77,10 +78,10 @@ class ObserverLearner(FrameMirroring):
     def train(self, new_states: np.ndarray, seed: int) -> dict[str, float]:
         return self.role.train(new_states, seed)
 
-    def predict_replay(self, indices: np.ndarray) -> np.ndarray:
+    def predict_replay(self, indices: np.ndarray) -> ObserverReading:
         return self.role.predict_replay(indices)
 
-    def predict_demo(self, indices: np.ndarray) -> np.ndarray:
+    def predict_demo(self, indices: np.ndarray) -> ObserverReading:
         return self.role.predict_demo(indices)
 
     def analysis(self) -> dict[str, float]:
@@ -99,8 +100,8 @@ class ObserverCalls(Protocol):
     """The `ObserverRole` methods `VGAIfOSOReward` calls; an `ObserverLearner`, or its actor's proxy."""
 
     def train(self, new_states: np.ndarray, seed: int) -> dict[str, float]: ...
-    def predict_replay(self, indices: np.ndarray) -> np.ndarray: ...
-    def predict_demo(self, indices: np.ndarray) -> np.ndarray: ...
+    def predict_replay(self, indices: np.ndarray) -> ObserverReading: ...
+    def predict_demo(self, indices: np.ndarray) -> ObserverReading: ...
     def analysis(self) -> dict[str, float]: ...
     def state_dict(self) -> dict: ...
     def load_state_dict(self, state: dict) -> None: ...

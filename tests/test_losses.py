@@ -5,7 +5,8 @@ import math
 import numpy as np
 import torch
 
-from vgaifoso_core.losses import (behaviour_weights, discriminator_loss, gradient_penalty, imitation_reward,
+from vgaifoso_core.losses import (behaviour_weights, discriminator_loss, effective_sample_fraction, ensemble_observer_loss,
+                                  expert_sampling_probabilities, gradient_penalty, head_disagreement, imitation_reward,
                                   observer_loss, ppo_policy_loss, ppo_value_loss, tcn_reward, triplet_loss)
 
 
@@ -87,3 +88,39 @@ def test_observer_triplet_and_tcn_by_hand():
     assert triplet_loss(a, p, n, margin=0.5).item() == 0.0  # 1 - 4 + 0.5 < 0
     assert triplet_loss(a, n, p, margin=0.5).item() == pytest_approx(3.5)  # 4 - 1 + 0.5
     assert tcn_reward(torch.tensor([[1.0, 1.0]]), torch.tensor([[0.0, 3.0]])).item() == pytest_approx(-5.0)
+
+
+def test_ensemble_observer_loss_and_head_disagreement_by_hand():
+    # two samples, two heads, one state dimension; targets 0 and 1
+    pred = torch.tensor([[[1.0], [3.0]], [[1.0], [1.0]]])  # [B=2, K=2, D=1]
+    target = torch.tensor([[0.0], [1.0]])
+    # squared errors: sample 0: heads 1, 9; sample 1: heads 0, 0
+    assert ensemble_observer_loss(pred, target).item() == pytest_approx((1 + 9 + 0 + 0) / 4)
+    # head 0 sees sample 0 twice and sample 1 once: (2*1 + 0) / 3; head 1 sees only sample 1: 0 / 1
+    resample = torch.tensor([[2.0, 0.0], [1.0, 1.0]])
+    assert ensemble_observer_loss(pred, target, resample).item() == pytest_approx((2 / 3 + 0.0) / 2)
+    # a head that sees no sample of the minibatch adds 0, not nan
+    assert ensemble_observer_loss(pred, target, torch.tensor([[0.0, 0.0], [1.0, 0.0]])).item() == pytest_approx(0.0)
+    # one head: the single-head MSE, exactly
+    one = pred[:, :1]
+    assert ensemble_observer_loss(one, target).item() == observer_loss(one[:, 0], target).item()
+    # variance over heads: sample 0 heads 1 and 3 -> 1; sample 1 agrees -> 0; averaged over dimensions
+    assert head_disagreement(pred).tolist() == pytest_approx([1.0, 0.0])
+    two_dims = torch.tensor([[[0.0, 0.0], [2.0, 4.0]]])  # variances 1 and 4 -> mean 2.5
+    assert head_disagreement(two_dims).tolist() == pytest_approx([2.5])
+    assert head_disagreement(pred[:, :1]).tolist() == [0.0, 0.0]
+
+
+def test_expert_sampling_probabilities_by_hand():
+    u = np.array([0.5, 1.0, 2.0, 4.0])  # reference 1: confidences 1, 1, 1/2, 1/4
+    p = expert_sampling_probabilities(u, reference=1.0, power=1.0)
+    assert p.tolist() == pytest_approx([1 / 2.75, 1 / 2.75, 0.5 / 2.75, 0.25 / 2.75])
+    p2 = expert_sampling_probabilities(u, reference=1.0, power=2.0)  # 1, 1, 1/4, 1/16
+    assert p2.tolist() == pytest_approx(np.array([1, 1, 0.25, 0.0625]) / 2.3125)
+    assert expert_sampling_probabilities(u, 1.0, 0.0).tolist() == pytest_approx([0.25] * 4)
+    # reference 0: only exact agreement weighs; none here... then uniform rather than nan
+    assert expert_sampling_probabilities(np.array([0.0, 1.0]), 0.0, 1.0).tolist() == pytest_approx([1.0, 0.0])
+    assert expert_sampling_probabilities(np.array([1.0, 2.0]), 0.0, 1.0).tolist() == pytest_approx([0.5, 0.5])
+    # Kish: uniform -> 1; (1/2, 1/2, 0, 0) -> 2 effective of 4
+    assert effective_sample_fraction(np.full(4, 0.25)) == pytest_approx(1.0)
+    assert effective_sample_fraction(np.array([0.5, 0.5, 0.0, 0.0])) == pytest_approx(0.5)

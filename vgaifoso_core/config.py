@@ -75,7 +75,8 @@ RANGES: dict[str, Range] = {
     "observer.learning_rate": _RATE, "observer.epochs": Range(1, 10**4), "observer.minibatches_per_epoch": _BATCH,
     "observer.batch_size": _BATCH, "observer.fifo_capacity": Range(1, 10**9), "observer.augment_shift": Range(0, 64),
     "observer.expert_transitions_per_iteration": _BATCH, "observer.analysis_frames": _BATCH,
-    "observer.joint_weight": Range(0.0, 1e6),
+    "observer.joint_weight": Range(0.0, 1e6), "observer.ensemble_heads": Range(1, 64),
+    "observer.expert_confidence": Range(0.0, 16.0),
     "discriminator.hidden_sizes": _WIDTH, "discriminator.learning_rate": _RATE,
     "discriminator.epochs": Range(1, 10**4), "discriminator.batch_size": _BATCH,
     "discriminator.gradient_penalty": Range(0.0, 1e6), "discriminator.warmup_iterations": Range(0, 10**7),
@@ -226,6 +227,17 @@ class ObserverConfig:
     # both sides, training observer and D together. 0 keeps the paper's two stages. Serial mode only
     # (observer and D must share a process); not with discriminator.absorbing_state.
     joint_weight: float = 0.0
+    # Output heads on the observer's shared encoder, each trained on its own bootstrap resample of every
+    # minibatch (Poisson(1) weights); the prediction is their mean, and their spread on a frame is the
+    # observer's uncertainty there (`observer_disagreement_*`), a signal that needs no expert state.
+    # 1: the paper's single head, unchanged.
+    ensemble_heads: int = 1
+    # Confidence weighting of the expert's side of D (needs ensemble_heads > 1): D draws expert
+    # transitions with probability proportional to min(1, u_ref / u)^expert_confidence, u being the
+    # heads' disagreement on the transition's frames and u_ref its median on the imitator's own frames
+    # that iteration, so D learns most from the expert frames the observer reads as well as the
+    # imitator's, least from those it extrapolates on. 0: uniform draws, as in the paper.
+    expert_confidence: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -420,6 +432,12 @@ def validate(cfg: TrainConfig) -> None:
          "cannot be combined with discriminator.absorbing_state; turn one off"),
         (cfg.observer.joint_weight == 0 or cfg.algo == "vgaifo-so", "observer.joint_weight",
          f"trains a state observer with its discriminator (vgaifo-so), not {cfg.algo}; set it to 0 for this algorithm"),
+        (cfg.observer.joint_weight == 0 or cfg.observer.ensemble_heads == 1, "observer.joint_weight",
+         "trains the observer's single head through D: set observer.ensemble_heads to 1 with it"),
+        (cfg.observer.expert_confidence == 0 or cfg.observer.ensemble_heads > 1, "observer.expert_confidence",
+         "weighs expert frames by the disagreement of the observer's heads: set observer.ensemble_heads to 2 or more"),
+        (cfg.observer.expert_confidence == 0 or cfg.algo == "vgaifo-so", "observer.expert_confidence",
+         f"weighs the expert's side of VGAIfO-SO's discriminator, not {cfg.algo}'s; set it to 0 for this algorithm"),
         (not cfg.discriminator.absorbing_state or cfg.algo in STATE_DISCRIMINATOR_ALGORITHMS, "discriminator.absorbing_state",
          f"needs a discriminator over states ({', '.join(STATE_DISCRIMINATOR_ALGORITHMS)}), not {cfg.algo}; "
          "turn it off for this algorithm"),

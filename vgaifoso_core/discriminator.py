@@ -54,13 +54,13 @@ class Discriminator:
         return torch.as_tensor(self.input_rms.normalize(inputs, clip=10.0), dtype=torch.float32, device=self.device)
 
     def update(self, imitator: np.ndarray, expert: np.ndarray, rng: np.random.Generator,
-               generator: torch.Generator | None = None) -> dict[str, float]:
-        """`epochs` passes over the imitator inputs, each minibatch against as many random expert inputs;
-        undone whole if a loss or gradient is not finite."""
-        return undo_on_divergence(self, lambda: self._update(imitator, expert, rng, generator))
+               generator: torch.Generator | None = None, expert_probabilities: np.ndarray | None = None) -> dict[str, float]:
+        """`epochs` passes over the imitator inputs, each minibatch against as many random expert inputs,
+        drawn uniformly or with `expert_probabilities`; undone whole if a loss or gradient is not finite."""
+        return undo_on_divergence(self, lambda: self._update(imitator, expert, rng, generator, expert_probabilities))
 
     def _update(self, imitator: np.ndarray, expert: np.ndarray, rng: np.random.Generator,
-                generator: torch.Generator | None) -> dict[str, float]:
+                generator: torch.Generator | None, expert_probabilities: np.ndarray | None) -> dict[str, float]:
         cfg = self.cfg
         if self.input_rms is not None:
             self.input_rms.update(imitator)
@@ -73,7 +73,10 @@ class Discriminator:
             order = rng.permutation(n)
             for start in range(0, n - mb + 1, mb):
                 x_im = self._tensor(imitator[order[start : start + mb]])
-                x_ex = self._tensor(expert[rng.integers(0, len(expert), size=mb)])
+                if expert_probabilities is None:
+                    x_ex = self._tensor(expert[rng.integers(0, len(expert), size=mb)])
+                else:
+                    x_ex = self._tensor(expert[rng.choice(len(expert), size=mb, p=expert_probabilities)])
                 loss, metrics = discriminator_loss(self.net(x_im), self.net(x_ex))
                 if cfg.gradient_penalty > 0:
                     gp = gradient_penalty(self.net, x_im, x_ex, generator)

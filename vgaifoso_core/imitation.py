@@ -24,7 +24,8 @@ from .envs import env_time_limit
 from .frames import FrameSource
 from .joint import joint_steps
 from .networks import INFERENCE_CHUNK
-from .observer import StateObserver, mean_l2_error
+from .losses import effective_sample_fraction, expert_sampling_probabilities
+from .observer import ObserverReading, StateObserver, mean_l2_error
 from .replay import PairedReplay
 from .seeding import RoleSeeds, learner_threads, torch_threads
 from .tcn import TCNEmbedder
@@ -209,30 +210,35 @@ class ObserverRole:
 
         return {f"joint_{k}": v for k, v in joint_steps(self.observer, discriminator, minibatches(), ocfg.joint_weight).items()}
 
-    def predict_replay(self, indices: np.ndarray) -> np.ndarray:
-        """s_hat for the imitator's frames at replay indices (any shape); each frame predicted once."""
-        return self._predict(self.replay, indices)
+    def predict_replay(self, indices: np.ndarray) -> ObserverReading:
+        """s_hat and the heads' disagreement for the imitator's frames at replay indices (any shape);
+        each frame read once."""
+        return self._read(self.replay, indices)
 
-    def predict_demo(self, indices: np.ndarray) -> np.ndarray:
-        """s_hat for demo frames (the expert's video) at frame indices (any shape)."""
-        return self._predict(self.demo, indices)
+    def predict_demo(self, indices: np.ndarray) -> ObserverReading:
+        """s_hat and the heads' disagreement for demo frames (the expert's video) at frame indices (any shape)."""
+        return self._read(self.demo, indices)
 
-    def _predict(self, source: FrameSource, indices: np.ndarray) -> np.ndarray:
-        """s_hat at `indices` (any shape) of `source`, each frame predicted once, its stacks gathered a
-        chunk at a time: an iteration's 4000 stacks never sit in memory together."""
+    def _read(self, source: FrameSource, indices: np.ndarray) -> ObserverReading:
+        """The observer's reading at `indices` (any shape) of `source`, each frame read once, its stacks
+        gathered a chunk at a time: an iteration's 4000 stacks never sit in memory together."""
         unique, inverse = np.unique(indices, return_inverse=True)
         stack, chunk = self.stack, INFERENCE_CHUNK
         with torch_threads(self.threads):
-            parts = [self.observer.predict(source.channel_stacks(unique[i:i + chunk], stack))
+            parts = [self.observer.read(source.channel_stacks(unique[i:i + chunk], stack))
                      for i in range(0, len(unique), chunk)]
-        pred = np.concatenate(parts) if parts else np.zeros((0, self.observer.target_rms.mean.shape[0]))
-        return pred[inverse.reshape(np.shape(indices))]
+        if parts:
+            states, disagreement = np.concatenate([p.states for p in parts]), np.concatenate([p.disagreement for p in parts])
+        else:
+            states, disagreement = np.zeros((0, self.observer.state_dim)), np.zeros(0)
+        at = inverse.reshape(np.shape(indices))
+        return ObserverReading(states[at], disagreement[at])
 
     def analysis(self) -> dict[str, float]:
         """The paper's observer analysis: mean L2 error on the expert's held-out true states."""
         if self.analysis_states is None:
             return {}
-        pred = self.predict_demo(self._analysis_idx)
+        pred = self.predict_demo(self._analysis_idx).states
         return {"observer_l2_error_expert": mean_l2_error(pred, self.analysis_states.states[self._analysis_idx])}
 
     def state_dict(self) -> dict:
@@ -272,7 +278,8 @@ class VGAIfOSOReward(RewardModel):
                                                        self.expert_t, self.expert_t1, int(rng.integers(2**63))))
         t1 = time.perf_counter()
         # The observer is frozen from here on: only predictions, no gradient steps, until next iteration.
-        s_hat = self.observer.predict_replay(np.stack([batch.frame_t, batch.frame_t1]))
+        imitator_reading = self.observer.predict_replay(np.stack([batch.frame_t, batch.frame_t1]))
+        s_hat = imitator_reading.states
         metrics["observer_l2_error_imitator"] = mean_l2_error(s_hat[1], batch.next_states)
         if self.cfg.discriminator.imitator_true_states:
             imitator_t, imitator_t1 = batch.states, batch.next_states
@@ -280,11 +287,13 @@ class VGAIfOSOReward(RewardModel):
             imitator_t, imitator_t1 = s_hat[0], s_hat[1]
         self._imitator_inputs, imitator_train = self.inputs.rows(imitator_t, imitator_t1, batch.terminated)
         pick = rng.integers(0, len(self.expert_t), size=self.cfg.observer.expert_transitions_per_iteration)
-        expert_hat = self.observer.predict_demo(np.stack([self.expert_t[pick], self.expert_t1[pick]]))
+        expert_reading = self.observer.predict_demo(np.stack([self.expert_t[pick], self.expert_t1[pick]]))
+        expert_hat = expert_reading.states
         _, expert_inputs = self.inputs.rows(expert_hat[0], expert_hat[1], self.expert_terminal[pick])
+        expert_p = self._expert_probabilities(imitator_reading, expert_reading, self.expert_terminal[pick], metrics)
         t2 = time.perf_counter()
         if self.train_discriminator:
-            d_metrics = self.discriminator.update(imitator_train, expert_inputs, rng, generator)
+            d_metrics = self.discriminator.update(imitator_train, expert_inputs, rng, generator, expert_p)
             metrics.update({f"discriminator_{k}": v for k, v in d_metrics.items()})
         _with_absorbing_reward(metrics, self.inputs, self.discriminator)
         t3 = time.perf_counter()
@@ -295,6 +304,26 @@ class VGAIfOSOReward(RewardModel):
         metrics.update({"time_observer_train_s": t1 - t0, "time_observer_inference_s": t2 - t1,
                         "time_discriminator_s": t3 - t2, "time_observer_analysis_s": time.perf_counter() - t3})
         return metrics
+
+    def _expert_probabilities(self, imitator: ObserverReading, expert: ObserverReading, expert_terminal: np.ndarray,
+                              metrics: dict[str, float]) -> np.ndarray | None:
+        """D's draw probabilities over the expert rows (`observer.expert_confidence`), or None for
+        uniform draws; the disagreement metrics whenever the observer has several heads. A transition's
+        disagreement is the mean of its two frames'."""
+        if self.cfg.observer.ensemble_heads == 1:
+            return None
+        u_imitator, u_expert = imitator.disagreement.mean(axis=0), expert.disagreement.mean(axis=0)
+        reference = float(np.median(u_imitator))
+        metrics["observer_disagreement_imitator"] = reference
+        metrics["observer_disagreement_expert"] = float(np.median(u_expert))
+        if self.cfg.observer.expert_confidence == 0:
+            return None
+        p = expert_sampling_probabilities(u_expert, reference, self.cfg.observer.expert_confidence)
+        metrics["discriminator_expert_effective_fraction"] = effective_sample_fraction(p)
+        if self.inputs.absorbing:  # each terminal transition's absorbing loop row, drawn as often as it
+            p = np.concatenate([p, p[np.asarray(expert_terminal, dtype=bool)]])
+            p = p / p.sum()
+        return p
 
     def rewards(self, batch):
         assert self._imitator_inputs is not None and len(self._imitator_inputs) == len(batch), "update() first"

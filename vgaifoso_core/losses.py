@@ -8,6 +8,7 @@ positive and grows as the discriminator mistakes the imitator for the expert.
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 
@@ -93,6 +94,46 @@ def gradient_penalty(
 def observer_loss(predicted_normalized: torch.Tensor, target_normalized: torch.Tensor) -> torch.Tensor:
     """Mean squared error between normalized predicted and true states (each dimension weighs the same)."""
     return ((predicted_normalized - target_normalized) ** 2).mean()
+
+
+def ensemble_observer_loss(predicted_normalized: torch.Tensor, target_normalized: torch.Tensor,
+                           resample: torch.Tensor | None = None) -> torch.Tensor:
+    """The observer's MSE over K heads: predicted [B, K, D] against target [B, D]. `resample` [B, K]
+    counts how often each head sees each sample in its bootstrap resample; each head's squared error
+    is averaged over its own resample, then the heads are averaged. None: every head sees every
+    sample once (with K = 1, `observer_loss`)."""
+    if resample is None:
+        return ((predicted_normalized - target_normalized[:, None, :]) ** 2).mean()
+    err = ((predicted_normalized - target_normalized[:, None, :]) ** 2).mean(dim=2)  # [B, K]
+    per_head = (err * resample).sum(dim=0) / resample.sum(dim=0).clamp(min=1.0)
+    return per_head.mean()
+
+
+def head_disagreement(predicted_normalized: torch.Tensor) -> torch.Tensor:
+    """[B]: the heads' variance (population, over K) averaged over state dimensions, from [B, K, D];
+    0 with one head."""
+    return predicted_normalized.var(dim=1, unbiased=False).mean(dim=1)
+
+
+def expert_sampling_probabilities(disagreement_expert: np.ndarray, reference: float, power: float) -> np.ndarray:
+    """Probabilities [N] of drawing each expert transition for D: proportional to
+    min(1, reference / u)^power, u the observer's disagreement on it. Transitions read no less surely
+    than the reference weigh 1; power 0 draws uniformly; a reference of 0 weighs only exact agreement."""
+    u = np.asarray(disagreement_expert, dtype=np.float64)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        confidence = np.where(u <= reference, 1.0, reference / u)
+    weights = confidence ** power
+    total = weights.sum()
+    if not np.isfinite(total) or total <= 0:
+        return np.full(len(u), 1.0 / len(u))
+    return weights / total
+
+
+def effective_sample_fraction(probabilities: np.ndarray) -> float:
+    """Kish's effective sample size over N, for draws with these probabilities: 1 when uniform,
+    1/N when one item takes them all."""
+    p = np.asarray(probabilities, dtype=np.float64)
+    return float(1.0 / (len(p) * np.square(p).sum()))
 
 
 def triplet_loss(anchor: torch.Tensor, positive: torch.Tensor, negative: torch.Tensor, margin: float) -> torch.Tensor:

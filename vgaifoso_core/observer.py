@@ -5,9 +5,16 @@ state) and then frozen while the discriminator trains and rewards are computed, 
 frames are mapped to states the imitator's policy can be compared with.
 Targets are standardized with the running statistics of the imitator's states, so every state
 dimension weighs the same in the loss whatever its units.
+
+With `ensemble_heads` K > 1 the encoder feeds K linear heads, each trained on its own bootstrap
+resample of every minibatch. Where the imitator's frames cover a pose, the heads agree; on frames
+unlike any it has seen (the expert's, early on) they extrapolate each its own way, so their spread
+is an uncertainty that the expert's states are not needed to measure.
 """
 
 from __future__ import annotations
+
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -15,7 +22,7 @@ import torch.nn.functional as F
 
 from .config import ObserverConfig
 from .divergence import check_finite, gradient_norm
-from .losses import observer_loss
+from .losses import ensemble_observer_loss, head_disagreement
 from .networks import INFERENCE_CHUNK, CNNRegressor, FrameInputBuffer, forward_in_chunks
 from .normalization import RunningMeanStd
 
@@ -35,6 +42,14 @@ def random_shift(x: torch.Tensor, pad: int, generator: torch.Generator | None = 
     return out.permute(0, 3, 1, 2).contiguous(memory_format=torch.channels_last)
 
 
+class ObserverReading(NamedTuple):
+    """What the observer reads off frames: states in the env's units [..., state_dim], and its heads'
+    disagreement [...] (mean over state dimensions of their variance, in normalized units; 0 with one head)."""
+
+    states: np.ndarray
+    disagreement: np.ndarray
+
+
 class StateObserver:
     """Frames -> states, trained by MSE on normalized targets."""
 
@@ -42,7 +57,9 @@ class StateObserver:
                  device: torch.device | str = "cpu"):
         self.cfg = cfg
         self.device = torch.device(device)
-        self.net = CNNRegressor(in_channels, height, width, state_dim).to(self.device)
+        self.heads = cfg.ensemble_heads
+        self.state_dim = state_dim
+        self.net = CNNRegressor(in_channels, height, width, self.heads * state_dim).to(self.device)
         self.optimizer = torch.optim.Adam(self.net.parameters(), lr=cfg.learning_rate)
         self.target_rms = RunningMeanStd((state_dim,))
         self.updates = 0
@@ -57,7 +74,11 @@ class StateObserver:
         self.net.train()
         x = random_shift(self._input(frames), self.cfg.augment_shift, generator)
         target = torch.as_tensor(self.target_rms.normalize(states), dtype=torch.float32, device=self.device)
-        loss = observer_loss(self.net(x), target)
+        resample = None
+        if self.heads > 1:  # online bootstrap: each head sees each sample Poisson(1) times
+            rates = torch.ones(len(x), self.heads)
+            resample = torch.poisson(rates, generator=generator).to(self.device)
+        loss = ensemble_observer_loss(self._heads(x), target, resample)
         check_finite("state observer loss", loss)
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
@@ -66,13 +87,26 @@ class StateObserver:
         self.updates += 1
         return loss.item()
 
+    def _heads(self, x: torch.Tensor) -> torch.Tensor:
+        """[B, heads, state_dim] normalized predictions."""
+        return self.net(x).view(len(x), self.heads, self.state_dim)
+
     @torch.no_grad()
+    def read(self, frames: np.ndarray, chunk: int = INFERENCE_CHUNK) -> ObserverReading:
+        """States (in the env's units: the heads' mean) and disagreement for frames uint8 [B, H, W, C];
+        the network is not changed."""
+        self.net.eval()
+
+        def forward(f: np.ndarray) -> torch.Tensor:
+            z = self._heads(self._input(f))
+            return torch.cat([z.mean(dim=1), head_disagreement(z)[:, None]], dim=1)
+
+        out = forward_in_chunks(forward, frames, chunk, empty_shape=(0, self.state_dim + 1))
+        return ObserverReading(self.target_rms.denormalize(out[:, :-1]), out[:, -1])
+
     def predict(self, frames: np.ndarray, chunk: int = INFERENCE_CHUNK) -> np.ndarray:
         """Predicted states (in the env's units) for frames uint8 [B, H, W, C]; the network is not changed."""
-        self.net.eval()
-        z = forward_in_chunks(lambda f: self.net(self._input(f)), frames, chunk,
-                              empty_shape=(0, self.target_rms.mean.shape[0]))
-        return self.target_rms.denormalize(z)
+        return self.read(frames, chunk).states
 
     def state_dict(self) -> dict:
         return {"network": self.net.state_dict(), "optimizer": self.optimizer.state_dict(),

@@ -131,7 +131,7 @@ def test_discriminator_learner_with_a_separate_observer_learner(ip_demos):
     # the mirror holds the states the workers wrote, and the observer's own predictions for the batch
     # are what the discriminator was fed
     np.testing.assert_array_equal(observer.mirror.replay.states(frame_t1), transitions.next_states)
-    s_hat = observer.predict_replay(frame_t1)
+    s_hat = observer.predict_replay(frame_t1).states
     np.testing.assert_allclose(learner.model._imitator_inputs[:, s_hat.shape[1]:], s_hat)
 
 
