@@ -29,7 +29,8 @@ import torch
 from vgaifoso_core.config import TrainConfig
 from vgaifoso_core.demos import DemoVideo, ExpertStates
 from vgaifoso_core.envs import PairedEnv
-from vgaifoso_core.imitation import ABSORBING_REWARD_KEY, OBSERVER_ALGOS
+from vgaifoso_core.algorithms import algorithm
+from vgaifoso_core.imitation import ABSORBING_REWARD_KEY
 from vgaifoso_core.ppo import Policy, PPOBatch
 from vgaifoso_core.replay import iteration_capacity, observer_fifo_capacity
 from vgaifoso_core.seeding import RoleSeeds
@@ -129,12 +130,13 @@ class RayEngine:
         # workers instead of after them: every actor imports torch and MuJoCo as it starts.
         with PairedEnv(cfg.env, seed=cfg.seed, render=False) as probe:
             self.state_dim, self.action_dim = probe.state_dim, probe.action_dim
-        gpus = gpus_per_learner(resources.get("GPU", 0), 3 if cfg.algo in OBSERVER_ALGOS else 2)
+        algo = algorithm(cfg.algo)
+        gpus = gpus_per_learner(resources.get("GPU", 0), algo.learners)
         self.policy_learner = PolicyLearnerActor.options(num_gpus=gpus).remote(
             self.cfg, self.state_dim, self.action_dim, self.cfg.env.num_envs, seeds.policy)
         # VGAIfO-SO's observer is a learner of its own; the discriminator learner asks it for predictions.
         self.observer_learner = None
-        if cfg.algo in OBSERVER_ALGOS:
+        if algo.has_observer:
             self.observer_learner = ObserverLearnerActor.options(num_gpus=gpus).remote(
                 self.cfg, self.state_dim, demo, expert_states, self.store, seeds.observer)
         self.reward_learner = RewardLearnerActor.options(num_gpus=gpus).remote(

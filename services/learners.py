@@ -20,7 +20,8 @@ import torch
 
 from vgaifoso_core.config import TrainConfig
 from vgaifoso_core.demos import DemoVideo, ExpertStates
-from vgaifoso_core.imitation import OBSERVER_ALGOS, ImitatorTransitions, ObserverRole, make_reward_model
+from vgaifoso_core.algorithms import algorithm
+from vgaifoso_core.imitation import ImitatorTransitions, ObserverRole, make_reward_model
 from vgaifoso_core.observer import ObserverReading
 from vgaifoso_core.ppo import PolicyWeights, PPOBatch, PPOLearner
 from vgaifoso_core.replay import iteration_capacity, observer_fifo_capacity
@@ -119,7 +120,7 @@ class RewardLearner(FrameMirroring):
         self.device = resolve_device(cfg.device)
         self.store = store_factory() if cfg.is_visual else None
         self.mirror = None
-        if cfg.is_visual and cfg.algo not in OBSERVER_ALGOS:
+        if cfg.is_visual and not algorithm(cfg.algo).has_observer:
             self.mirror = ReplayMirror(self.store, iteration_capacity(cfg), _frame_shape(cfg), state_dim)
         self.rng = np.random.default_rng(seed)
         self.generator = torch.Generator().manual_seed(seed)

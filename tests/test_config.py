@@ -46,7 +46,7 @@ def test_toml_round_trip(tmp_path):
     ({"observer": {"joint_weight": 0.5}, "discriminator": {"absorbing_state": True}},
      "'observer.joint_weight' cannot be combined with discriminator.absorbing_state"),
     ({"algo": "tcn", "discriminator": {"absorbing_state": True}},
-     "'discriminator.absorbing_state' needs a discriminator over states (gaifo, vgaifo-so, control-untrained-d), not tcn"),
+     "'discriminator.absorbing_state' needs a discriminator over states (vgaifo-so, gaifo, control-untrained-d), not tcn"),
 ])
 def test_bad_keys_and_types_are_refused_with_the_key_named(table, phrase):
     with pytest.raises(ConfigError, match=phrase.replace("(", r"\(").replace(")", r"\)")):

@@ -13,6 +13,7 @@ import pytest
 
 from conftest import tiny_config
 from vgaifoso_core import config as config_mod
+from vgaifoso_core.algorithms import ALGORITHMS
 from vgaifoso_core.demos import StatesPurpose, load_demo_video, load_expert_states
 from vgaifoso_core.paths import REPO_ROOT
 from vgaifoso_core.sweep_spec import (RunStatus, SpecError, load_spec, move_aside_partial, parse_spec, plan_runs,
@@ -210,7 +211,7 @@ def test_the_shipped_specs_load_and_plan():
     results = plan_runs(load_spec(REPO_ROOT / "configs" / "sweeps" / "cpu_swimmer_hopper.toml", cwd=REPO_ROOT))
     by_env = {env: sorted((p.algo, p.num_demos, p.seed) for p in results if p.env == env)
               for env in ("Swimmer-v5", "Hopper-v5")}
-    assert by_env["Swimmer-v5"] == sorted([(a, 10, s) for a in config_mod.ALGORITHMS for s in (0, 1, 2)]
+    assert by_env["Swimmer-v5"] == sorted([(a, 10, s) for a in ALGORITHMS for s in (0, 1, 2)]
                                           + [(a, k, 0) for a in ("vgaifo-so", "gaifo") for k in (1, 5, 20)])
     assert by_env["Hopper-v5"] == sorted((a, 10, s) for a in ("gaifo", "vgaifo-so", "control-constant", "control-untrained-d")
                                          for s in (0, 1, 2))

@@ -11,7 +11,7 @@ import torch
 
 from conftest import tiny_config
 from vgaifoso_core.checkpoint import load_checkpoint
-from vgaifoso_core.config import ALGORITHMS
+from vgaifoso_core.algorithms import ALGORITHMS
 from vgaifoso_core.demos import ExpertStates, StatesPurpose, load_demo_video, load_expert_states
 from vgaifoso_core.sweep_spec import RunStatus, run_status
 from vgaifoso_core.trainer import METRICS_FILE, ImitationTrainer, load_run_policy

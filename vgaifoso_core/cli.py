@@ -17,10 +17,11 @@ from pathlib import Path
 
 from . import config as config_mod
 from . import inputs
+from .algorithms import ALGORITHMS, algorithm
 from .strict_json import dumps as json_line
 from .checkpoint import CheckpointError
 from .config import ConfigError, EnvConfig, TrainConfig
-from .demos import (DemoError, StatesPurpose, check_demos_target, frames_sha256, load_demo_video, load_expert_states,
+from .demos import (DemoError, check_demos_target, frames_sha256, load_demo_video, load_expert_states,
                     save_demos, states_path_for)
 from .divergence import TrainingDiverged
 from .inputs import UsageError, config_integer, integer, real
@@ -324,10 +325,9 @@ def _train(args: argparse.Namespace, out: Path, new_cfg: TrainConfig | None, eng
         raise ValueError(f"--resume {out}: {demos_path} is not the recording this run started with (the frames "
                          f"of its first {cfg.num_demos} demos differ); put that recording back there, or start a new run")
     expert_states = None
-    needs_states = {"gaifo": StatesPurpose.GAIFO_PRIVILEGED, "vgaifo-so": StatesPurpose.OBSERVER_ANALYSIS,
-                    "control-untrained-d": StatesPurpose.OBSERVER_ANALYSIS}.get(cfg.algo)
-    if needs_states is not None and (cfg.algo == "gaifo" or states_path_for(demos_path).is_file()):
-        expert_states = load_expert_states(demos_path, demo, needs_states)
+    purpose = algorithm(cfg.algo).reads_expert_states(states_path_for(demos_path).is_file())
+    if purpose is not None:
+        expert_states = load_expert_states(demos_path, demo, purpose)
     trainer = ImitationTrainer(cfg, demo, expert_states, out, log=_log, engine_factory=engine_factory, listeners=listeners)
     if resume:
         trainer.restore(tree)
@@ -472,7 +472,7 @@ def build_parser() -> argparse.ArgumentParser:
     di.set_defaults(func=cmd_demos_import)
 
     tr = sub.add_parser("train", help="imitate from video demonstrations")
-    tr.add_argument("--algo", choices=config_mod.ALGORITHMS)
+    tr.add_argument("--algo", choices=ALGORITHMS)
     tr.add_argument("--env")
     tr.add_argument("--demos", help="demo video file (default: recorded from the shipped expert, cached)")
     tr.add_argument("--config", help="TOML config; flags override it")

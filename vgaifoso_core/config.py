@@ -16,16 +16,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-ALGORITHMS = ("vgaifo-so", "gaifo", "vgaifo", "tcn", "control-constant", "control-untrained-d")
-"""Imitation algorithms; the two `control-*` ones expose survival bias (docs/background.md)."""
-
-VISUAL_ALGORITHMS = ("vgaifo-so", "vgaifo", "tcn", "control-untrained-d")
-"""Algorithms that need rendered frames from the imitator's rollouts."""
-
-STATE_DISCRIMINATOR_ALGORITHMS = ("gaifo", "vgaifo-so", "control-untrained-d")
-"""Algorithms whose discriminator reads state transitions (true or observed): the absorbing state's home."""
-
-
 CPUS_ENV = "VGAIFOSO_CPUS"
 """The CPUs a run may use where it shares the machine (a sweep sets it for each run it starts); it
 bounds the learners' threads under `learner_threads = 0`."""
@@ -403,7 +393,8 @@ class TrainConfig:
     @property
     def is_visual(self) -> bool:
         """Whether the imitator's rollouts must render frames."""
-        return self.algo in VISUAL_ALGORITHMS
+        from .algorithms import algorithm  # the registry reads demos, which read this module
+        return algorithm(self.algo).needs_frames
 
     @property
     def ppo_minibatch_size(self) -> int:
@@ -413,9 +404,12 @@ class TrainConfig:
 def validate(cfg: TrainConfig) -> None:
     """Refuse values no run can use, with the key named: each number against its range (RANGES), then
     the choices and the orderings between keys."""
+    from .algorithms import REGISTRY, describe  # the registry reads demos, which read this module
     check_ranges(cfg)
+    if cfg.algo not in REGISTRY:
+        raise ConfigError(f"config key 'algo' must be one of {describe()}")
+    algo = REGISTRY[cfg.algo]
     checks = [  # (SACConfig orders its own keys)
-        (cfg.algo in ALGORITHMS, "algo", f"must be one of {', '.join(ALGORITHMS)}"),
         (cfg.device in ("auto", "cpu", "cuda"), "device", "must be auto, cpu or cuda"),
         (cfg.schedule in SCHEDULES, "schedule", f"must be one of {', '.join(SCHEDULES)}"),
         (cfg.expert_algo in ("ppo", "sac"), "expert_algo", "must be ppo or sac"),
@@ -438,8 +432,8 @@ def validate(cfg: TrainConfig) -> None:
          "weighs expert frames by the disagreement of the observer's heads: set observer.ensemble_heads to 2 or more"),
         (cfg.observer.expert_confidence == 0 or cfg.algo == "vgaifo-so", "observer.expert_confidence",
          f"weighs the expert's side of VGAIfO-SO's discriminator, not {cfg.algo}'s; set it to 0 for this algorithm"),
-        (not cfg.discriminator.absorbing_state or cfg.algo in STATE_DISCRIMINATOR_ALGORITHMS, "discriminator.absorbing_state",
-         f"needs a discriminator over states ({', '.join(STATE_DISCRIMINATOR_ALGORITHMS)}), not {cfg.algo}; "
+        (not cfg.discriminator.absorbing_state or algo.state_discriminator, "discriminator.absorbing_state",
+         f"needs a discriminator over states ({describe(lambda a: a.state_discriminator)}), not {cfg.algo}; "
          "turn it off for this algorithm"),
     ]
     for ok, key, why in checks:

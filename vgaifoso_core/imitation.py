@@ -16,6 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from .algorithms import algorithm
 from .config import TrainConfig
 from .demos import DemoVideo, ExpertStates
 from .divergence import undo_on_divergence
@@ -29,10 +30,6 @@ from .observer import ObserverReading, StateObserver, mean_l2_error
 from .replay import PairedReplay
 from .seeding import RoleSeeds, learner_threads, torch_threads
 from .tcn import TCNEmbedder
-
-OBSERVER_ALGOS = ("vgaifo-so", "control-untrained-d")
-"""Algorithms with a state observer (`ObserverRole`); the Ray runtime gives it a learner actor of its own."""
-
 
 @dataclass(frozen=True)
 class ImitatorTransitions:
@@ -409,28 +406,39 @@ def _episode_transitions(lengths: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return t, t + 1
 
 
+@dataclass
+class RewardContext:
+    """What a reward model's factory (`algorithms.Algorithm.build`) may build it from."""
+
+    cfg: TrainConfig
+    state_dim: int
+    demo: DemoVideo
+    replay: PairedReplay | None
+    expert_states: ExpertStates | None
+    device: torch.device
+    rng: np.random.Generator
+    observer: ObserverRole | None
+    time_limit: int | None
+
+    def frames(self) -> PairedReplay:
+        """The imitator's frames, for reward models that read them."""
+        assert self.replay is not None, f"{self.cfg.algo} renders frames: pass the replay"
+        return self.replay
+
+    def observer_role(self) -> ObserverRole:
+        """The observer given (the distributed runtime's, which holds the frames), else one in this process."""
+        if self.observer is not None:
+            return self.observer
+        return ObserverRole(self.cfg, self.state_dim, self.demo, self.frames(), self.device, self.expert_states,
+                            RoleSeeds.of(self.cfg.seed).observer)
+
+
 def make_reward_model(cfg: TrainConfig, state_dim: int, demo: DemoVideo, replay: PairedReplay | None,
                       expert_states: ExpertStates | None, device: torch.device, rng: np.random.Generator,
                       observer: ObserverRole | None = None) -> RewardModel:
-    """The reward model of `cfg.algo`. `expert_states` feeds GAIfO's D, and the observer analysis only.
-    `observer` replaces the in-process observer (the distributed runtime passes a remote one, which holds
-    the frames: `replay` may then be None)."""
+    """The reward model of `cfg.algo`, from its registry entry. `expert_states` feeds GAIfO's D, and the
+    observer analysis only. `observer` replaces the in-process observer (the distributed runtime passes a
+    remote one, which holds the frames: `replay` may then be None)."""
     time_limit = env_time_limit(cfg.env.id) if cfg.discriminator.absorbing_state else None
-    if cfg.algo == "control-constant":
-        return ConstantReward()
-    if cfg.algo == "gaifo":
-        if expert_states is None:
-            raise ValueError("gaifo needs the expert's true states file beside the demos (it is the privileged baseline)")
-        return GAIfOReward(cfg, expert_states, demo.episode_lengths, device, time_limit)
-    if cfg.algo in OBSERVER_ALGOS:
-        if observer is None:
-            assert replay is not None, f"{cfg.algo} renders frames: pass the replay, or the observer that holds it"
-            observer = ObserverRole(cfg, state_dim, demo, replay, device, expert_states, RoleSeeds.of(cfg.seed).observer)
-        return VGAIfOSOReward(cfg, state_dim, demo, observer, device, train_discriminator=cfg.algo == "vgaifo-so",
-                              time_limit=time_limit)
-    assert replay is not None, f"{cfg.algo} renders frames: pass the replay"
-    if cfg.algo == "vgaifo":
-        return VGAIfOReward(cfg, demo, replay, device)
-    if cfg.algo == "tcn":
-        return TCNReward(cfg, demo, replay, device, rng)
-    raise ValueError(f"unknown algo {cfg.algo}")
+    context = RewardContext(cfg, state_dim, demo, replay, expert_states, device, rng, observer, time_limit)
+    return algorithm(cfg.algo).build(context)

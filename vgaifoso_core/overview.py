@@ -15,14 +15,15 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from .paper_numbers import PAPER_ENV_STEPS, PAPER_NUM_DEMOS, paper_number
-from .report import CONTROLS, RESULTS_FILE, TableRow, find_runs, fmt_interval, group_runs, table_row
+from .algorithms import ALGORITHMS, CONTROLS
+from .report import RESULTS_FILE, TableRow, find_runs, fmt_interval, group_runs, table_row
 from .run_archive import ARCHIVE_DIR, dedupe_runs
 
 OVERVIEW_FILE = "README.md"
 TASKS = ("Swimmer-v5", "HalfCheetah-v5", "Hopper-v5", "Walker2d-v5", "InvertedDoublePendulum-v5", "InvertedPendulum-v5")
 """Rows, in the order that says most first: no termination (only imitation scores), then the tasks whose
 episodes end when the robot falls, then the pendulums, where survival alone reaches the expert."""
-COLUMNS = ("vgaifo-so", "gaifo", "vgaifo", "tcn", *CONTROLS)
+COLUMNS = (*(a for a in ALGORITHMS if a not in CONTROLS), *CONTROLS)
 
 
 def archives_under(root: Path) -> list[Path]:

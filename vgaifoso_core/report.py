@@ -30,16 +30,14 @@ from pathlib import Path
 import numpy as np
 
 from . import config as config_mod
-from .config import ALGORITHMS, ConfigError, TrainConfig
+from .algorithms import ALGORITHMS, CONTROLS
+from .config import ConfigError, TrainConfig
 from .evaluation import FINAL_EVAL_KEY
 from .paper_numbers import PAPER_ENV_STEPS, PAPER_NUM_DEMOS, paper_number
 from .run_archive import ARCHIVE_DIR, check_nothing_dropped, dedupe_runs, write_archive
 from .stats import Curve, Interval, aggregate_curves, first_reaching, iqm, t_interval
 from .strict_json import row_with_nan
 from .sweep_spec import CONFIG_FILE, METRICS_FILE, SUMMARY_FILE, flatten
-
-CONTROLS = ("control-constant", "control-untrained-d")
-"""The survival-bias controls (docs/background.md): they score by staying alive, not by imitating."""
 
 CURVES_FILE = "learning_curves.png"
 VARIANT_CURVES_FILE = "learning_curves_variants.png"
@@ -271,7 +269,7 @@ def _series(env: str, algo: str, num_demos: int, variant: str, keyed: Sequence[K
 
 def group_runs(records: Sequence[RunRecord]) -> list[Series]:
     """Series by (env, algo, demo count), split into variants where configs differ; envs and algos in
-    a stable order (envs as first seen, algos as in config.ALGORITHMS)."""
+    a stable order (envs as first seen, algos as in algorithms.ALGORITHMS)."""
     groups: dict[tuple[str, str, int], list[RunRecord]] = defaultdict(list)
     env_order: dict[str, None] = {}
     for r in records:

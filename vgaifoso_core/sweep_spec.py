@@ -9,7 +9,7 @@ so that running the same spec again finds every run: complete ones (summary.json
 interrupted ones (checkpoint.pt without summary.json) are resumed, the rest start. The format:
 
     root = "runs/sweeps/cpu_hour"     # required: where the run folders go
-    algos = ["vgaifo-so", "gaifo"]    # required (here or in every [[grid]]): names from config.ALGORITHMS
+    algos = ["vgaifo-so", "gaifo"]    # required (here or in every [[grid]]): names from algorithms.ALGORITHMS
     envs = ["InvertedPendulum-v5"]    # required (here or in every [[grid]]): Gymnasium env ids
     num_demos = [10]                  # demonstration trajectories (default [10]; at most 20 with the shipped demos)
     seeds = [0, 1, 2]                 # default [0]
@@ -52,7 +52,8 @@ from pathlib import Path
 from typing import Any
 
 from . import config as config_mod
-from .config import ALGORITHMS, RANGES, ConfigError, Range, TrainConfig, read_toml
+from .algorithms import ALGORITHMS
+from .config import RANGES, ConfigError, Range, TrainConfig, read_toml
 from .paths import safe_name
 from .run_lock import busy_pid
 

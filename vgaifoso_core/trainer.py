@@ -25,7 +25,8 @@ from .demos import DemoVideo, ExpertStates
 from .envs import PairedEnv
 from .evaluation import FINAL_EVAL_KEY, held_out_evaluation, held_out_summary, random_return, run_episodes
 from .divergence import SKIPPED, TrainingDiverged
-from .imitation import ABSORBING_REWARD_KEY, OBSERVER_ALGOS, ObserverRole, make_reward_model
+from .algorithms import algorithm
+from .imitation import ABSORBING_REWARD_KEY, ObserverRole, make_reward_model
 from .phase_times import discriminator_seconds
 from .ppo import Policy, PPOLearner
 from .replay import PairedReplay, observer_fifo_capacity
@@ -78,7 +79,7 @@ class SerialEngine:
         # Acting happens on the CPU beside the envs; the learner's weights are copied over after each update.
         self.acting = self.learner.policy if device.type == "cpu" else Policy(state_dim, action_dim, cfg.ppo)
         observer = None
-        if cfg.algo in OBSERVER_ALGOS:
+        if algorithm(cfg.algo).has_observer:
             seed_everything(seeds.observer, cfg.torch_threads)
             observer = ObserverRole(cfg, state_dim, demo, self.replay, device, expert_states, seeds.observer)
         seed_everything(seeds.reward, cfg.torch_threads)
