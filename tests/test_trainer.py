@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 
 import gymnasium as gym
 import numpy as np
@@ -26,19 +27,81 @@ def make_trainer(algo, ip_demos, out, expert_states=None, **changes):
     return ImitationTrainer(cfg, video, expert_states, out, log=lambda _line: None)
 
 
-def weights(trainer) -> dict[str, torch.Tensor]:
-    out = {f"policy.{k}": v.clone() for k, v in trainer.engine.learner.policy.net.state_dict().items()}
-    tree = trainer.engine.reward_model.state_dict()
-    for part, state in tree.items():
-        if isinstance(state, dict) and "network" in state:
-            out.update({f"{part}.{k}": v.clone() for k, v in state["network"].items()})
+RANDOM_STREAMS = ("numpy_rng", "generator")
+"""Keys of the engine's tree that end so hold a random generator's state: not learned (and absent
+from old checkpoints, which still resume), so `weights` leaves them out."""
+
+
+def flatten_learned(tree, path: str = "") -> dict[str, torch.Tensor]:
+    """Every tensor, array and number of a checkpoint tree by its dotted path, however deeply a role
+    nests it: networks, optimizer moments and steps, normalizer statistics, update counters."""
+    out: dict[str, torch.Tensor] = {}
+    items = tree.items() if isinstance(tree, dict) else enumerate(tree) if isinstance(tree, (list, tuple)) else None
+    if items is not None:
+        for key, value in items:
+            if not str(key).endswith(RANDOM_STREAMS):
+                out.update(flatten_learned(value, f"{path}.{key}" if path else str(key)))
+    elif isinstance(tree, torch.Tensor):
+        out[path] = tree.detach().clone()
+    elif isinstance(tree, np.ndarray):
+        out[path] = torch.from_numpy(np.array(tree))
+    elif isinstance(tree, (int, float)):
+        out[path] = torch.tensor(tree)
     return out
 
 
+def weights(trainer) -> dict[str, torch.Tensor]:
+    """Every learned tensor of every role of the run (policy and value net, PPO's optimizer and
+    normalizers, the discriminator's, the observer's nested under reward_model.observer, TCN's
+    embedder), from the engine's own checkpoint tree: what a run is, so nothing a role learns hides."""
+    return flatten_learned(trainer.engine.state_dict())
+
+
+def differing(a: dict[str, torch.Tensor], b: dict[str, torch.Tensor]) -> list[str]:
+    """The paths whose tensors differ (NaN where the other has NaN counts as equal), and those only one
+    side has (an optimizer that never stepped holds no moments), in sorted order."""
+    same = lambda x, y: x.shape == y.shape and torch.equal(x.isnan(), y.isnan()) and \
+        torch.equal(x.nan_to_num(), y.nan_to_num())  # noqa: E731
+    return sorted(k for k in a.keys() | b.keys() if k not in a or k not in b or not same(a[k], b[k]))
+
+
 def assert_same_weights(a, b):
-    assert a.keys() == b.keys()
-    for k in a:
-        assert torch.equal(a[k], b[k]), f"{k} differs"
+    assert not (diff := differing(a, b)), f"{diff[:5]} differ"
+
+
+ROLE_PARTS = {
+    "policy": ("learner.network.actor_log_std", "learner.optimizer.param_groups", "learner.obs_rms.mean",
+               "learner.return_scaler.rms.mean"),
+    "discriminator": ("reward_model.discriminator.network.", "reward_model.discriminator.optimizer."),
+    "state discriminator": ("reward_model.discriminator.input_rms.mean",),
+    "observer": ("reward_model.observer.observer.network.", "reward_model.observer.observer.optimizer.",
+                 "reward_model.observer.observer.target_rms.mean"),
+    "tcn": ("reward_model.embedder.network.",),
+}
+ROLES = {"vgaifo-so": ("policy", "discriminator", "state discriminator", "observer"),
+         "control-untrained-d": ("policy", "discriminator", "state discriminator", "observer"),
+         "gaifo": ("policy", "discriminator", "state discriminator"), "vgaifo": ("policy", "discriminator"),
+         "tcn": ("policy", "tcn"), "control-constant": ("policy",)}
+
+
+@pytest.mark.parametrize("algo", ALGORITHMS)
+def test_weights_holds_every_role_of_every_algorithm(algo, ip_demos, tmp_path):
+    """The comparison behind the leak tests sees each role an algorithm has, the observer's nested
+    networks, optimizers and normalizers included, and no role it lacks."""
+    flat = weights(make_trainer(algo, ip_demos, tmp_path))
+    for role, parts in ROLE_PARTS.items():
+        present = [any(k.startswith(part) for k in flat) for part in parts]
+        assert present == [role in ROLES[algo]] * len(parts), (role, present)
+
+
+def test_flatten_learned_by_hand():
+    tree = {"a": {"network": {"w": torch.ones(2)}, "torch_generator": torch.zeros(3, dtype=torch.uint8)},
+            "b": [np.array([1.5]), 4, "text"], "numpy_rng": {"state": 7}}
+    flat = flatten_learned(tree)
+    assert sorted(flat) == ["a.network.w", "b.0", "b.1"]
+    assert torch.equal(flat["b.0"], torch.tensor([1.5], dtype=torch.float64)) and flat["b.1"].item() == 4
+    changed = flatten_learned({**tree, "a": {"network": {"w": torch.tensor([1.0, float("nan")])}}})
+    assert differing(flat, changed) == ["a.network.w"] and differing(changed, changed) == []
 
 
 @pytest.mark.parametrize("algo", ALGORITHMS)
@@ -66,29 +129,133 @@ class NaNReward(gym.Wrapper):
         return obs, float("nan"), terminated, truncated, info
 
 
-@pytest.mark.parametrize("algo", ["vgaifo-so", "gaifo", "vgaifo", "tcn"])
-def test_true_reward_never_reaches_an_imitator(algo, ip_demos, tmp_path):
+def _remember(seen: dict, rollout):
+    seen["rollout"] = rollout
+    return rollout
+
+
+def leak_reward_into_ppo(trainer) -> None:
+    """Planted leak: PPO learns from the imitation reward plus the env's own."""
+    engine = trainer.engine
+    collect, update = engine.collector.collect, engine.learner.update
+    seen: dict = {}
+    engine.collector.collect = lambda *a, **k: _remember(seen, collect(*a, **k))
+    engine.learner.update = lambda batch, rewards, *a: update(batch, rewards + seen["rollout"].env_rewards, *a)
+
+
+def leak_reward_into_reward_model(trainer) -> None:
+    """Planted leak: the reward model trains on next states whose first entry carries the env's reward."""
+    engine = trainer.engine
+    collect, update = engine.collector.collect, engine.reward_model.update
+    seen: dict = {}
+    engine.collector.collect = lambda *a, **k: _remember(seen, collect(*a, **k))
+
+    def leaky(batch, rng, generator):
+        leaked = batch.next_states.copy()
+        leaked[:, 0] += seen["rollout"].env_rewards.reshape(-1)
+        return update(replace(batch, next_states=leaked), rng, generator)
+
+    engine.reward_model.update = leaky
+
+
+def true_reward_changes(algo, ip_demos, tmp_path, plant=None) -> list[str]:
+    """The learned tensors that differ after 2 iterations between a run on the env's reward and one on
+    NaN rewards (with `plant` put into the NaN run): none, unless something learns from the reward."""
     plain = make_trainer(algo, ip_demos, tmp_path / "plain")
     poisoned = make_trainer(algo, ip_demos, tmp_path / "nan")
     for env in poisoned.engine.collector.envs:
         env.env = NaNReward(env.env)
+    if plant is not None:
+        plant(poisoned)
     for t in (plain, poisoned):
         for _ in range(2):
             t._iteration()
-    assert_same_weights(weights(plain), weights(poisoned))
+    return differing(weights(plain), weights(poisoned))
 
 
-def test_expert_states_never_train_vgaifo_so(ip_demos, tmp_path):
-    """The privileged states only measure the observer: scrambling them changes that metric and nothing else."""
+@pytest.mark.parametrize("algo", ALGORITHMS)
+def test_true_reward_never_reaches_an_imitator(algo, ip_demos, tmp_path):
+    assert true_reward_changes(algo, ip_demos, tmp_path) == []
+
+
+@pytest.mark.parametrize("plant, algo, role", [
+    (leak_reward_into_ppo, "control-constant", "learner."),
+    (leak_reward_into_reward_model, "vgaifo-so", "reward_model.observer.observer."),
+    (leak_reward_into_reward_model, "gaifo", "reward_model.discriminator."),
+])
+def test_a_planted_true_reward_leak_is_caught(plant, algo, role, ip_demos, tmp_path):
+    """The comparison above fails when the env's reward is fed in: into PPO, or into the reward model
+    (for VGAIfO-SO it shows in the observer's nested weights, which the test once never compared)."""
+    changed = true_reward_changes(algo, ip_demos, tmp_path, plant)
+    assert any(k.startswith(role) for k in changed), changed
+
+
+def scrambled(states: ExpertStates) -> ExpertStates:
+    return ExpertStates(env_id=states.env_id, episode_lengths=states.episode_lengths,
+                        states=np.random.default_rng(0).normal(size=states.states.shape) * 100)
+
+
+def leak_expert_states_into_observer(trainer) -> None:
+    """Planted leak: the observer's target statistics also take in the expert's true states."""
+    role = trainer.engine.reward_model.observer
+    train = role.train
+
+    def leaky(new_states, seed):
+        role.observer.observe_states(role.analysis_states.states)
+        return train(new_states, seed)
+
+    role.train = leaky
+
+
+def expert_states_changes(algo, ip_demos, tmp_path, plant=None) -> list[str]:
+    """The learned tensors that differ after an iteration between runs given the real expert states and
+    scrambled ones (with `plant` put into the scrambled run)."""
     video = load_demo_video(ip_demos)
-    real = load_expert_states(ip_demos, video, StatesPurpose.OBSERVER_ANALYSIS)
-    garbage = ExpertStates(env_id=real.env_id, episode_lengths=real.episode_lengths,
-                           states=np.random.default_rng(0).normal(size=real.states.shape) * 100)
-    a = make_trainer("vgaifo-so", ip_demos, tmp_path / "a", expert_states=real)
-    b = make_trainer("vgaifo-so", ip_demos, tmp_path / "b", expert_states=garbage)
+    purpose = StatesPurpose.GAIFO_PRIVILEGED if algo == "gaifo" else StatesPurpose.OBSERVER_ANALYSIS
+    real = load_expert_states(ip_demos, video, purpose)
+    a = make_trainer(algo, ip_demos, tmp_path / "a", expert_states=real)
+    b = make_trainer(algo, ip_demos, tmp_path / "b", expert_states=scrambled(real))
+    if plant is not None:
+        plant(b)
     ma, mb = a._iteration(), b._iteration()
-    assert ma["observer_l2_error_expert"] < 5 < mb["observer_l2_error_expert"]
-    assert_same_weights(weights(a), weights(b))
+    if "observer_l2_error_expert" in ma:  # the one thing the states are for: measuring the observer
+        assert ma["observer_l2_error_expert"] < 5 < mb["observer_l2_error_expert"]
+    return differing(weights(a), weights(b))
+
+
+@pytest.mark.parametrize("algo", [a for a in ALGORITHMS if a != "gaifo"])
+def test_expert_states_never_train_an_imitator(algo, ip_demos, tmp_path):
+    """The privileged states only measure the observer: scrambling them changes that metric and nothing else."""
+    assert expert_states_changes(algo, ip_demos, tmp_path) == []
+
+
+@pytest.mark.parametrize("plant, algo, role", [
+    (None, "gaifo", "reward_model.discriminator."),  # the privileged baseline trains D on them, by design
+    (leak_expert_states_into_observer, "vgaifo-so", "reward_model.observer.observer.target_rms"),
+    (leak_expert_states_into_observer, "control-untrained-d", "reward_model.observer.observer.target_rms"),
+])
+def test_expert_states_that_do_train_are_caught(plant, algo, role, ip_demos, tmp_path):
+    changed = expert_states_changes(algo, ip_demos, tmp_path, plant)
+    assert any(k.startswith(role) for k in changed), changed
+
+
+def test_control_untrained_d_keeps_its_discriminator_at_its_initial_weights(ip_demos, tmp_path):
+    """The control's D never takes a step (its optimizer and input statistics stay untouched too),
+    while its observer and policy do learn; flipped to training, the same check sees D move."""
+    still, trained = (make_trainer("control-untrained-d", ip_demos, tmp_path / name) for name in ("still", "trained"))
+    trained.engine.reward_model.train_discriminator = True  # the planted fault: D trains after all
+    for t in (still, trained):
+        before = weights(t)
+        for _ in range(2):
+            t._iteration()
+        changed = differing(before, weights(t))
+        moved = [k for k in changed if k.startswith("reward_model.discriminator.")]
+        assert any(k.startswith("reward_model.observer.observer.network.") for k in changed)
+        assert any(k.startswith("learner.network.") for k in changed)
+        if t is still:
+            assert moved == [] and t.engine.reward_model.discriminator.updates == 0
+        else:
+            assert "reward_model.discriminator.updates" in moved and len(moved) > 3
 
 
 def test_same_seed_same_run_other_seed_other_run(ip_demos, tmp_path):
