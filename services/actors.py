@@ -2,7 +2,9 @@
 
 Each actor holds one role object and forwards calls to it; all logic lives in the roles. Rollout
 workers are restarted by Ray when they die (`max_restarts=-1`); the coordinator notices the failed
-call, counts the restart, and asks the new incarnation again.
+call, counts the restart, and asks the new incarnation again. The learners are not: their weights and
+optimizers live only in their memory, so a new process would start from nothing; a dead learner ends
+the run with a checkpoint instead (vgaifoso_core/faults.py).
 
 Resources: a rollout worker reserves one CPU (it works the whole time); the learners reserve none,
 since they run while the workers wait for the next weights (the phases alternate), and otherwise
@@ -50,8 +52,15 @@ def runtime_env() -> dict[str, Any]:
     return {"env_vars": env}
 
 
+class InProcess:
+    """`pid()`: which process an actor is (a new one means a restart; fault tests kill it by it)."""
+
+    def pid(self) -> int:
+        return os.getpid()
+
+
 @ray.remote(num_cpus=1, max_restarts=-1, max_task_retries=0)
-class RolloutWorkerActor:
+class RolloutWorkerActor(InProcess):
     def __init__(self, worker_id: int, cfg, store: StoreSpec, run_id: str, seed: int):
         self.worker = RolloutWorker(worker_id, cfg, store.open() if cfg.is_visual else None, run_id, seed)
 
@@ -61,12 +70,9 @@ class RolloutWorkerActor:
     def collect(self, steps: int, weights):
         return self.worker.collect(steps, weights)
 
-    def pid(self) -> int:
-        return os.getpid()
-
 
 @ray.remote(num_cpus=0)
-class ObserverLearnerActor:
+class ObserverLearnerActor(InProcess):
     def __init__(self, cfg, state_dim: int, demo, expert_states, store: StoreSpec, seed: int):
         self.role = ObserverLearner(cfg, state_dim, demo, expert_states, store.open, seed)
 
@@ -118,7 +124,7 @@ class ObserverActorProxy:
 
 
 @ray.remote(num_cpus=0)
-class RewardLearnerActor:
+class RewardLearnerActor(InProcess):
     def __init__(self, cfg, state_dim: int, demo, expert_states, store: StoreSpec, seed: int, observer=None):
         proxy = None if observer is None else ObserverActorProxy(observer)
         self.role = RewardLearner(cfg, state_dim, demo, expert_states, store.open, seed, observer=proxy)
@@ -137,7 +143,7 @@ class RewardLearnerActor:
 
 
 @ray.remote(num_cpus=0)
-class PolicyLearnerActor:
+class PolicyLearnerActor(InProcess):
     def __init__(self, cfg, state_dim: int, action_dim: int, num_envs: int, seed: int):
         self.role = PolicyLearner(cfg, state_dim, action_dim, num_envs, seed)
 

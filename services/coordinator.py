@@ -29,6 +29,7 @@ import torch
 from vgaifoso_core.config import TrainConfig
 from vgaifoso_core.demos import DemoVideo, ExpertStates
 from vgaifoso_core.envs import PairedEnv
+from vgaifoso_core.faults import EngineFault
 from vgaifoso_core.imitation import ABSORBING_REWARD_KEY, OBSERVER_ALGOS
 from vgaifoso_core.ppo import Policy, PPOBatch
 from vgaifoso_core.replay import iteration_capacity, observer_fifo_capacity
@@ -37,6 +38,7 @@ from vgaifoso_core.trainer import rollout_metrics
 
 from .actors import ObserverLearnerActor, PolicyLearnerActor, RewardLearnerActor, RolloutWorkerActor, runtime_env
 from .replay.actor import ReplayActor, StoreSpec
+from .replay.store import StoreError
 from .learners import TransitionBatch
 from .rollout_worker import WorkerBatch
 
@@ -150,6 +152,30 @@ class RayEngine:
         self.records_lost = 0
         self.worker_lag: dict[int, int] = {}
         self._next: _Collection | None = None  # the collection under way while the learners learn (overlap)
+        # What the driver waits on now: "collection", "reward update" (the frames' ingest, the observer's
+        # and the discriminator's updates), "policy update", or None between iterations (faults name it).
+        self.phase: str | None = None
+
+    def _stateful_actors(self) -> dict[str, Any]:
+        """The actors that hold the run's state in memory only, by the name a fault gives them."""
+        named = {"replay store actor": self._replay_actor, "observer learner": self.observer_learner,
+                 "discriminator learner": self.reward_learner, "policy learner": self.policy_learner}
+        return {name: actor for name, actor in named.items() if actor is not None}
+
+    def _fault(self, exc: BaseException, state_intact: bool) -> EngineFault:
+        """The one-line fault for a call that failed: the stateful actors found dead (each is asked
+        for its pid), or the replay store's own error."""
+        cause = getattr(exc, "cause", None) or exc
+        if isinstance(cause, StoreError):
+            return EngineFault(f"the replay store failed during the {self.phase}: {cause}", state_intact)
+        dead = []
+        for name, actor in self._stateful_actors().items():
+            try:
+                ray.get(actor.pid.remote(), timeout=30)
+            except (ray.exceptions.RayActorError, ray.exceptions.GetTimeoutError):
+                dead.append(name)
+        what = " and the ".join(dead) if dead else f"an actor ({type(cause).__name__})"
+        return EngineFault(f"the {what} died during the {self.phase} and cannot be restarted with its state", state_intact)
 
     @property
     def policy(self) -> Policy:
@@ -173,6 +199,13 @@ class RayEngine:
             i, ref = pending.popitem()
             try:
                 out[i] = ray.get(ref)
+            except ray.exceptions.RayTaskError as exc:
+                # The worker lives and its collection raised: the store refused its records, or the store
+                # actor is gone. Before any learner moved, so the learners' state is the last iteration's.
+                # (Checked first: such an error is also an instance of its cause, a RayActorError.)
+                if isinstance(exc, (StoreError, ray.exceptions.RayActorError)):
+                    raise self._fault(exc, state_intact=True) from None
+                raise
             except (ray.exceptions.RayActorError, ray.exceptions.ActorUnavailableError) as exc:
                 # Ray restarts the worker; records are put at the end of a collection, so its partial
                 # batch never reached the store and nothing half-written is left. Ask the new one.
@@ -211,8 +244,17 @@ class RayEngine:
             self.log(f"rollout worker {i} restarted (pid {pid}); its share of this iteration is collected again")
 
     def iterate(self, iteration: int) -> dict[str, float]:
+        try:
+            return self._iterate(iteration)
+        except (ray.exceptions.RayActorError, StoreError) as exc:  # a learner or the store actor, or the store
+            raise self._fault(exc, state_intact=self.phase == "collection") from None
+        finally:
+            self.phase = None
+
+    def _iterate(self, iteration: int) -> dict[str, float]:
         cfg = self.cfg
         t0 = time.perf_counter()
+        self.phase = "collection"
         collection, self._next = self._next or self._launch(), None
         parts = self._gather(collection)
         t1 = time.perf_counter()
@@ -224,12 +266,14 @@ class RayEngine:
             owner = self.observer_learner or self.reward_learner
             frames_ref = owner.ingest.remote(transitions.keys_new, transitions.keys_t, transitions.keys_t1)
             transitions = replace(transitions, keys_t=None, keys_t1=None, keys_new=None)
+        self.phase = "reward update"
         rewards, metrics = ray.get(self.reward_learner.update_and_reward.remote(transitions, frames_ref))
         rewards = rewards.reshape(batch.states.shape[0], batch.states.shape[1])
         t2 = time.perf_counter()
         acted_version = min(p.policy_version for p in parts)
         metrics["policy_lag"] = self.weights.version - acted_version
         if iteration >= cfg.discriminator.warmup_iterations:
+            self.phase = "policy update"
             ppo_metrics, self.weights = ray.get(self.policy_learner.update.remote(
                 batch, rewards, iteration / cfg.num_iterations, metrics.get(ABSORBING_REWARD_KEY)))
             self.acting.load_weights(self.weights)
@@ -245,6 +289,7 @@ class RayEngine:
             "time_reward_model_update_s": t2 - t1, "time_ppo_s": t3 - t2,
             "policy_version": self.weights.version, "actor_restarts": self.actor_restarts,
             "replay_records_lost": self.records_lost, "records_written": sum(p.records_written for p in parts),
+            "replay_store_retries": metrics.get("replay_store_retries", 0.0) + sum(p.store_retries for p in parts),
             **{f"worker_{w}_version_lag": lag for w, lag in self.worker_lag.items()},
         })
         return metrics

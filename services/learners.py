@@ -32,6 +32,9 @@ OBSERVER_REJECTED_KEY = "observer_replay_rejected_records"
 """Corrupt records the observer learner's store client skipped so far; the reward learner adds them
 to its own in `replay_rejected_records` (each Ray actor opens the store itself)."""
 
+OBSERVER_RETRIES_KEY = "observer_replay_store_retries"
+"""Likewise for the calls the observer learner's store client retried (`replay_store_retries`)."""
+
 FrameIndices = tuple[np.ndarray, np.ndarray]
 """(frame_t, frame_t1): a mirror's indices of the frames showing s_t and s_t+1 of each transition."""
 
@@ -86,7 +89,8 @@ class ObserverLearner(FrameMirroring):
     def analysis(self) -> dict[str, float]:
         """The observer analysis, and the corrupt records this learner's store client skipped so far
         (analysis is the last call of an iteration's update, so the count covers its reads)."""
-        return {**self.role.analysis(), OBSERVER_REJECTED_KEY: float(self.mirror.store.rejected_count)}
+        return {**self.role.analysis(), OBSERVER_REJECTED_KEY: float(self.mirror.store.rejected_count),
+                OBSERVER_RETRIES_KEY: float(self.mirror.store.retries)}
 
     def state_dict(self) -> dict:
         return self.role.state_dict()
@@ -138,6 +142,7 @@ class RewardLearner(FrameMirroring):
             # This learner's store client's rejections, plus those of a separate observer learner's.
             metrics["replay_rejected_records"] = (float(self.store.rejected_count)
                                                   + metrics.pop(OBSERVER_REJECTED_KEY, 0.0))
+            metrics["replay_store_retries"] = float(self.store.retries) + metrics.pop(OBSERVER_RETRIES_KEY, 0.0)
         return rewards, metrics
 
     def state_dict(self) -> dict:

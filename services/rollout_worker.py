@@ -50,6 +50,7 @@ class WorkerBatch:
     render_seconds: float = 0.0
     collect_seconds: float = 0.0  # the whole collection in the worker: stepping, rendering, acting, the put
     records_written: int = 0
+    store_retries: int = 0  # calls this worker's store client retried after a lost connection, so far
     last_seq: int = -1
     pid: int = field(default_factory=os.getpid)  # the process that collected it: a new one means a restart
 
@@ -110,7 +111,8 @@ class RolloutWorker:
             time_index=rollout.transitions.time_index.reshape(steps, n_envs),
             keys_t=keys_t, keys_t1=keys_t1, keys_new=keys_new, finished_episodes=rollout.finished_episodes,
             frames_rendered=rollout.frames_rendered, render_seconds=rollout.render_seconds,
-            records_written=written, last_seq=self._seq, collect_seconds=time.perf_counter() - start,
+            records_written=written, store_retries=self.store.retries if self.store is not None else 0,
+            last_seq=self._seq, collect_seconds=time.perf_counter() - start,
         )
 
     def _records(self, rollout, n_envs: int) -> tuple[list[Key], list[Key], list[StepRecord]]:

@@ -15,6 +15,7 @@ from vgaifoso_core.checkpoint import load_checkpoint
 from vgaifoso_core.config import ALGORITHMS
 from vgaifoso_core.demos import ExpertStates, StatesPurpose, load_demo_video, load_expert_states
 from vgaifoso_core.sweep_spec import RunStatus, run_status
+from vgaifoso_core.faults import EngineFault, RunStopped
 from vgaifoso_core.trainer import METRICS_FILE, ImitationTrainer, load_run_policy
 
 
@@ -289,6 +290,49 @@ def test_restore_continues_counters_weights_and_curve(ip_demos, tmp_path):
     second.run()
     rows = [json.loads(line) for line in (tmp_path / METRICS_FILE).read_text().splitlines()]
     assert [r["iteration"] for r in rows] == [1, 2, 3, 4] and rows[-1]["env_steps"] == 1024
+
+
+@pytest.mark.parametrize("fails_in, intact, holds", [(4, True, 3), (4, False, 2), (1, False, None)])
+def test_an_engine_fault_stops_the_run_with_a_checkpoint_and_one_line(fails_in, intact, holds, ip_demos, tmp_path):
+    """A fault before any learner moved is checkpointed where it hit; one after leaves the last periodic
+    checkpoint (every 2 iterations here). Either way one line says which iteration --resume continues
+    from, only whole iterations are logged, and the run is not marked finished."""
+    t = make_trainer("gaifo", ip_demos, tmp_path, total_steps=1024, checkpoint_every=2)
+    iterate = t.engine.iterate
+
+    def failing(iteration: int):
+        if iteration + 1 == fails_in:
+            raise EngineFault("the policy learner died during the policy update and cannot be restarted", intact)
+        return iterate(iteration)
+
+    t.engine.iterate = failing
+    with pytest.raises(RunStopped) as stopped:
+        t.run()
+    message = str(stopped.value)
+    assert message.startswith(f"stopped in iteration {fails_in}: the policy learner died") and "\n" not in message
+    rows = [json.loads(line) for line in (tmp_path / METRICS_FILE).read_text().splitlines()]
+    assert [r["iteration"] for r in rows] == list(range(1, fails_in)) and not (tmp_path / "summary.json").exists()
+    if holds is None:
+        assert message.endswith("no checkpoint was written yet: start the run again")
+        assert not (tmp_path / "checkpoint.pt").exists()
+    else:
+        assert message.endswith(f"holds iteration {holds}: `vgaifoso train --resume {tmp_path}` continues from it")
+        assert load_checkpoint(tmp_path / "checkpoint.pt")["iteration"] == holds
+
+
+def test_restore_swaps_metrics_in_whole(ip_demos, tmp_path):
+    """restore() cuts metrics.jsonl to the checkpoint's iteration by writing it beside and renaming:
+    no temp file is left, and the rows kept are byte for byte the ones before."""
+    first = make_trainer("gaifo", ip_demos, tmp_path, total_steps=1024)
+    rows = [json.dumps({"iteration": i, "env_steps": 256 * i}) for i in (1, 2, 3)]
+    (tmp_path / METRICS_FILE).write_text("".join(r + "\n" for r in rows))
+    first._iteration()
+    first.save()
+    inode = (tmp_path / METRICS_FILE).stat().st_ino
+    make_trainer("gaifo", ip_demos, tmp_path, total_steps=1024).restore(load_checkpoint(tmp_path / "checkpoint.pt"))
+    assert (tmp_path / METRICS_FILE).read_text() == rows[0] + "\n"
+    assert (tmp_path / METRICS_FILE).stat().st_ino != inode  # a new file swapped in, not the old one rewritten
+    assert not [p.name for p in tmp_path.iterdir() if p.name.endswith(".tmp")]
 
 
 def test_a_checkpoint_from_before_the_per_role_generators_still_resumes(ip_demos, tmp_path):

@@ -23,6 +23,7 @@ from .config import ConfigError, EnvConfig, TrainConfig
 from .demos import (DemoError, StatesPurpose, check_demos_target, frames_sha256, load_demo_video, load_expert_states,
                     save_demos, states_path_for)
 from .divergence import TrainingDiverged
+from .faults import RunStopped
 from .inputs import UsageError, config_integer, integer, real
 from .minari_demos import DEFAULT_TOLERANCE  # Minari itself is imported only by the commands that use it
 from .paths import REPO_ROOT, cache_dir, cache_entry_lock, safe_name
@@ -542,7 +543,7 @@ def main(argv: list[str] | None = None, build=build_parser) -> int:
         where = f"{exc.filename}: " if exc.filename else ""
         print(f"vgaifoso: error: {where}{exc.strerror or exc}", file=sys.stderr)
         return 2
-    except TrainingDiverged as exc:
+    except (TrainingDiverged, RunStopped) as exc:  # stopped with a checkpoint that --resume continues
         print(f"vgaifoso: error: {exc}", file=sys.stderr)
         return 3
     except KeyboardInterrupt:

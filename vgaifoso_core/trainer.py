@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import sys
 import time
 from collections.abc import Callable
@@ -25,6 +26,7 @@ from .demos import DemoVideo, ExpertStates
 from .envs import PairedEnv
 from .evaluation import FINAL_EVAL_KEY, held_out_evaluation, held_out_summary, random_return, run_episodes
 from .divergence import SKIPPED, TrainingDiverged
+from .faults import EngineFault, RunStopped
 from .imitation import ABSORBING_REWARD_KEY, OBSERVER_ALGOS, ObserverRole, make_reward_model
 from .phase_times import discriminator_seconds
 from .ppo import Policy, PPOLearner
@@ -176,13 +178,17 @@ def learner_throughput(cfg: TrainConfig, metrics: dict[str, float]) -> dict[str,
     return out
 
 
+def replace_text(path: Path, text: str) -> None:
+    """Write `text` whole beside `path` and swap it in (os.replace), so that a reader, or a process
+    killed on the way, finds the old file or the new one, never half of either."""
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
 def write_summary(run_dir: Path, summary: dict) -> None:
-    """summary.json, the mark of a finished run: written whole beside it and swapped in, so that a
-    reader (a sweep's plan, a report) never sees half of it."""
-    path = Path(run_dir) / SUMMARY_FILE
-    tmp = path.with_suffix(".tmp")
-    tmp.write_text(strict_json.dumps(summary, indent=2) + "\n")
-    tmp.replace(path)
+    """summary.json, the mark of a finished run (a sweep's plan and a report read it), swapped in whole."""
+    replace_text(Path(run_dir) / SUMMARY_FILE, strict_json.dumps(summary, indent=2) + "\n")
 
 
 class ImitationTrainer:
@@ -208,6 +214,7 @@ class ImitationTrainer:
         self.start_time = time.time()
         self.elapsed_before = 0.0
         self._checkpoint_seconds: float | None = None
+        self.saved_iteration: int | None = None  # the iteration the run folder's checkpoint holds
         self.consecutive_skipped = 0
 
     @property
@@ -263,7 +270,10 @@ class ImitationTrainer:
         try:
             with open(self.out_dir / METRICS_FILE, "a") as metrics_file:
                 while self.iteration < cfg.num_iterations:
-                    metrics = self._iteration()
+                    try:
+                        metrics = self._iteration()
+                    except EngineFault as fault:
+                        self._stop(fault)
                     metrics["wall_time_s"] = self.elapsed_before + time.time() - self.start_time
                     metrics_file.write(strict_json.dumps(metrics) + "\n")
                     metrics_file.flush()
@@ -293,6 +303,18 @@ class ImitationTrainer:
         }
         write_summary(self.out_dir, summary)
         return summary
+
+    def _stop(self, fault: EngineFault) -> None:
+        """End the run on an engine fault with a checkpoint: of this moment if the learners are intact,
+        else the last periodic one; one line says why and how to go on."""
+        if fault.state_intact:
+            self.save()
+        if self.saved_iteration is None:
+            where = "no checkpoint was written yet: start the run again"
+        else:
+            where = (f"the checkpoint in {self.out_dir} holds iteration {self.saved_iteration}: "
+                     f"`vgaifoso train --resume {self.out_dir}` continues from it")
+        raise RunStopped(f"stopped in iteration {self.iteration + 1}: {fault}; {where}") from None
 
     def _check_divergence(self, metrics: dict[str, float]) -> None:
         """Count iterations in a row with an undone update; past the limit, checkpoint and stop. The
@@ -342,19 +364,21 @@ class ImitationTrainer:
             "run_info": {"demonstrator_return": self.info.demonstrator_return, "random_return": self.info.random_return},
         })
         save_policy(self.out_dir / POLICY_FILE, self.engine.policy, self.cfg, self.info, self.engine.env_steps)
+        self.saved_iteration = self.iteration
         self._checkpoint_seconds = time.perf_counter() - start
 
     def restore(self, tree: dict) -> None:
         """Continue from a checkpoint; metrics logged after it (by a run killed later) are dropped,
-        so the curve continues from exactly the restored iteration."""
-        self.iteration = int(tree["iteration"])
+        so the curve continues from exactly the restored iteration. The file is swapped in whole: a
+        resume killed here leaves the old rows, which the next resume cuts the same way."""
+        self.iteration = self.saved_iteration = int(tree["iteration"])
         self.elapsed_before = float(tree["wall_time_s"])
         self.engine.load_state_dict(tree["engine"])
         path = self.out_dir / METRICS_FILE
         if path.is_file():
             kept = [line for line in path.read_text().splitlines()
                     if line.strip() and json.loads(line)["iteration"] <= self.iteration]
-            path.write_text("".join(line + "\n" for line in kept))
+            replace_text(path, "".join(line + "\n" for line in kept))
 
 
 def save_policy(path: Path, policy: Policy, cfg: TrainConfig, info: RunInfo, env_steps: int) -> None:

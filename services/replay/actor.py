@@ -6,6 +6,7 @@ torch nor MuJoCo: one process fewer to load them while a run starts.
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
 from typing import Any
 
@@ -18,7 +19,9 @@ from .store import ReplayStore, open_store
 
 @ray.remote(num_cpus=0)
 class ReplayActor:
-    """The embedded store, in one actor, so workers and learners in other processes share it."""
+    """The embedded store, in one actor, so workers and learners in other processes share it. Not
+    restarted when it dies: a new one would be empty, and the records of the iteration under way and
+    the seqs the workers continue from would be gone; the run ends with a checkpoint instead."""
 
     def __init__(self, capacity: int, run_id: str):
         self.store = EmbeddedStore(capacity, run_id)
@@ -37,6 +40,9 @@ class ReplayActor:
 
     def rejected(self) -> int:
         return self.store.rejected_count
+
+    def pid(self) -> int:
+        return os.getpid()
 
     def get_stacks(self, keys, stack: int):
         return self.store.get_stacks(keys, stack)
@@ -68,6 +74,8 @@ class PredrawnUniforms:
 
 class RemoteStore:
     """The `ReplayStore` methods the roles use, forwarded to a `ReplayActor`."""
+
+    retries = 0  # Ray's calls are not retried: a dead store actor ends the run (vgaifoso_core/faults.py)
 
     def __init__(self, handle: Any):
         self._handle = handle

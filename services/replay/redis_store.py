@@ -177,6 +177,7 @@ class RedisStore(ReplayStore):
             except (redis.ConnectionError, redis.TimeoutError) as err:
                 last = err
                 if attempt + 1 < self.max_attempts:
+                    self.retries += 1
                     time.sleep(min(self.max_backoff_s, self.backoff_s * 2**attempt))
         raise StoreUnavailableError(
             f"cannot reach Redis at {self.where} ({what}, {self.max_attempts} attempts): {str(last).rstrip('.')}; "

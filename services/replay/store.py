@@ -137,6 +137,8 @@ class ReplayStore(ABC):
 
     run_id: str
     capacity: int
+    # Calls this client tried again after a lost connection (Redis); its outages that met a call.
+    retries: int = 0
 
     @abstractmethod
     def put(self, records: Sequence[StepRecord]) -> int:
