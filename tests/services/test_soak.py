@@ -16,16 +16,15 @@ the private part stayed within 1%) and are the store's, bounded by its size.
 
 from __future__ import annotations
 
+import importlib.util
 import os
 import re
-import signal
 import subprocess
 import sys
 import time
 import urllib.request
 from pathlib import Path
 
-import numpy as np
 import pytest
 
 REPO = Path(__file__).resolve().parents[2]
@@ -36,37 +35,19 @@ SETTLE_SECONDS = 10.0
 # first iteration, then 510 -> 519 MiB over the next 60).
 WARM_ITERATIONS = 2
 FILL_TIMEOUT_SECONDS = 900.0
-CAPACITY = 4096
-
-CONFIG = f"""
-algo = "vgaifo-so"
-total_steps = 100000000
-num_demos = 3
-eval_every = 1000000
-checkpoint_every = 5
-[env]
-id = "Hopper-v5"
-[ppo]
-rollout_steps = 256
-[observer]
-fifo_capacity = {CAPACITY}
-minibatches_per_epoch = 8
-expert_transitions_per_iteration = 256
-analysis_frames = 64
-"""
 
 
-def typical_growth(series: list[int]) -> float:
-    """Relative rise of a memory series' typical level: the median of its last third against the median
-    of its first third. A leak raises the whole series (its memory is never given back); a transient
-    peak, or a dip while a process briefly holds less, moves a median by at most one sample, wherever
-    it falls. (Seen on the observer learner under load: peaks of +200 MiB in 1 sample of 6, dips of
-    -30 MiB, and a level that rose 1.7% over 60 iterations.)"""
-    third = len(series) // 3
-    if third < 2:
-        raise ValueError(f"{len(series)} samples: too few to compare the first and last thirds")
-    first, last = float(np.median(series[:third])), float(np.median(series[-third:]))
-    return (last - first) / first
+def _soak_benchmark():
+    """benchmarks/soak.py, the owner of the soak's config, process tree and growth measures."""
+    spec = importlib.util.spec_from_file_location("soak_benchmark", REPO / "benchmarks" / "soak.py")
+    module = sys.modules[spec.name] = importlib.util.module_from_spec(spec)  # its dataclasses look it up
+    spec.loader.exec_module(module)
+    return module
+
+
+bench = _soak_benchmark()
+CAPACITY, CONFIG = bench.CAPACITY, bench.CONFIG
+typical_growth, descendants, command_name = bench.typical_growth, bench.descendants, bench.command_name
 
 
 def test_typical_growth_sees_a_leak_through_peaks_and_dips_and_not_them_alone():
@@ -84,22 +65,39 @@ def test_typical_growth_sees_a_leak_through_peaks_and_dips_and_not_them_alone():
         typical_growth([300] * 5)
 
 
-def descendants(root: int) -> list[int]:
-    """The pids of `root`'s process tree (Ray's raylet, workers and actors started by the driver)."""
-    children: dict[int, list[int]] = {}
-    for entry in Path("/proc").iterdir():
-        if entry.name.isdigit():
-            try:
-                ppid = int(re.search(r"^PPid:\s+(\d+)", (entry / "status").read_text(), re.M).group(1))
-            except (OSError, AttributeError):
-                continue
-            children.setdefault(ppid, []).append(int(entry.name))
-    out, todo = [], [root]
-    while todo:
-        pid = todo.pop()
-        out.append(pid)
-        todo += children.get(pid, [])
-    return out
+def test_theil_sen_growth_by_hand():
+    """Slopes of the 6 pairs of (0, 100), (1, 110), (2, 120), (3, 400): 10, 10, 100, 10, 145, 280 ->
+    median (10 + 100) / 2 = 55; over 3 s, against the median level 115: 165 / 115. Without the
+    outlier: 10 over 2 s against 110. A lone peak: slopes of +-800/30 and +-800/60 around six 0s."""
+    assert bench.theil_sen_growth([0, 1, 2, 3], [100, 110, 120, 400]) == pytest.approx(55 * 3 / 115)
+    assert bench.theil_sen_growth([0, 1, 2], [100, 110, 120]) == pytest.approx(20 / 110)
+    assert bench.theil_sen_growth([0, 30, 60, 90, 120], [100, 100, 900, 100, 100]) == 0.0  # one peak alone
+    with pytest.raises(ValueError):
+        bench.theil_sen_growth([0], [100])
+
+
+def test_smaps_rollup_private_and_shared_by_hand():
+    text = ("Rss:              10240 kB\nShared_Clean:       512 kB\nShared_Dirty:       256 kB\n"
+            "Private_Clean:      128 kB\nPrivate_Dirty:     9344 kB\nPss_Shmem:            0 kB\n")
+    assert bench.parse_smaps_rollup(text) == bench.Memory(private=(128 + 9344) * 1024, shared=(512 + 256) * 1024)
+    assert bench.process_memory(os.getpid()).private > 10 * 2**20  # this interpreter
+
+
+def test_growth_report_keeps_processes_that_lived_through_the_window_worst_first():
+    mib = 2**20
+    t = [0, 30, 60, 90, 120]
+    series = {
+        1: bench.Series("flat", t, [100 * mib] * 5, [5 * mib] * 5),
+        2: bench.Series("leak", t, [100 * mib, 100 * mib, 110 * mib, 120 * mib, 130 * mib], [5 * mib] * 5),
+        3: bench.Series("late", t[2:], [200 * mib] * 3, [0] * 3),  # started after the warm-up: not compared
+        4: bench.Series("tiny", t, [mib] * 5, [0] * 5),
+    }
+    rows = bench.growth_report(series, warmup_s=30)
+    assert [r["name"] for r in rows] == ["leak", "flat"]
+    assert rows[0]["last_over_first"] == 1.3 and rows[0]["samples"] == 4
+    # slopes over 30..120: (110-100)/30, (120-100)/60, (130-100)/90, 10/30, 20/60, 10/30 -> all 1/3 MiB/s
+    assert rows[0]["theil_sen_growth"] == pytest.approx((mib / 3) * 90 / (115 * mib))
+    assert rows[1]["theil_sen_growth"] == 0.0 and rows[1]["typical_growth"] is None  # under 6 samples
 
 
 def resident_bytes(pid: int) -> tuple[int, int] | None:
@@ -117,13 +115,6 @@ def resident_bytes(pid: int) -> tuple[int, int] | None:
     if len(kb) != 3:
         return None
     return (kb["RssAnon"] + kb["RssFile"]) * 1024, kb["RssShmem"] * 1024
-
-
-def command_name(pid: int) -> str:
-    try:
-        return Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")[:120]
-    except OSError:
-        return "?"
 
 
 def scrape(port: int) -> dict[str, float]:
@@ -177,12 +168,7 @@ def test_long_run_keeps_memory_flat_and_the_store_bounded(tmp_path):
             time.sleep(2)
         final = scrape(port)
     finally:
-        os.killpg(proc.pid, signal.SIGTERM)
-        try:
-            proc.wait(timeout=30)
-        except subprocess.TimeoutExpired:
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.wait()
+        bench.stop_run(proc, timeout_s=30)
 
     warm = full_at + SETTLE_SECONDS
     assert final["vgaifoso_iterations_total"] >= 3
