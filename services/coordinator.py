@@ -174,8 +174,11 @@ class RayEngine:
                 ray.get(actor.pid.remote(), timeout=30)
             except (ray.exceptions.RayActorError, ray.exceptions.GetTimeoutError):
                 dead.append(name)
-        what = " and the ".join(dead) if dead else f"an actor ({type(cause).__name__})"
-        return EngineFault(f"the {what} died during the {self.phase} and cannot be restarted with its state", state_intact)
+        if not dead:  # unreachable for a while, not gone: still no way to tell what the call changed
+            return EngineFault(f"a call of the {self.phase} failed ({type(cause).__name__}), though every learner "
+                               "answers again", state_intact)
+        return EngineFault(f"the {' and the '.join(dead)} died during the {self.phase} and cannot be restarted "
+                           "with its state", state_intact)
 
     @property
     def policy(self) -> Policy:
