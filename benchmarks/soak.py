@@ -4,14 +4,15 @@ Every `--interval` seconds (30 by default) each process of the run's tree (the d
 raylet, the rollout workers, the store and learner actors) is read from /proc/PID/smaps_rollup:
 private memory (USS: Private_Clean + Private_Dirty, pages no other process maps) and shared memory
 (Shared_Clean + Shared_Dirty: libraries, and the pages of Ray's object store that several processes
-map). After the warm-up (`--warmup`, from the first sample) it prints, per process that lived through
-the window, its private memory's last/first ratio and two robust trends: `typical_growth` (median of
-the last third against the first third) and `theil_sen_growth` (the median slope over all pairs of
-samples, times the window, over the median level), then names the worst process. Neither trend is
+map). After the warm-up (`--warmup` seconds from the end of the first 2 iterations) it prints, per
+process that lived through the window, its private memory's last/first ratio and two robust trends:
+`typical_growth` (median of the last third against the first third) and `theil_sen_growth` (the
+median slope over all pairs of samples, times the window, over the median level), then names the
+worst process. Neither trend is
 moved by a single transient peak, which a last/first ratio can land in.
 
     python benchmarks/soak.py --minutes 30                 # the issue's figure, on a quiet machine
-    python benchmarks/soak.py --minutes 3 --json           # a quick check; one JSON object on stdout
+    python benchmarks/soak.py --minutes 3 --warmup 0 --json  # a quick check; one JSON object on stdout
 
 The demos are recorded into the temporary folder first (or give --demos). The observer's FIFO is small
 (4096 records), so the replay store fills within the warm-up and evicts from then on: growth after it
@@ -38,6 +39,9 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 CAPACITY = 4096
 """The observer's FIFO (records): small, so that the store is full and evicting early in a soak."""
+WARM_ITERATIONS = 2
+"""Iterations logged before the warm-up starts: by then every actor exists and has run its first update
+(a learner's first update grows torch's allocator once)."""
 
 CONFIG = f"""
 algo = "vgaifo-so"
@@ -192,6 +196,8 @@ def soak(minutes: float, interval_s: float, warmup_s: float, demos: Path | None,
              "--workers", "2", "--envs-per-worker", "2", "--metrics-port", "0", "--out", str(folder / "run")],
             cwd=REPO, env=env, stdout=sink, stderr=subprocess.STDOUT, start_new_session=True)
     series: dict[int, Series] = {}
+    metrics = folder / "run" / "metrics.jsonl"
+    warm_at = None  # when WARM_ITERATIONS were logged
     try:
         deadline = time.monotonic() + 600
         while "metrics on http" not in log.read_text():
@@ -210,20 +216,25 @@ def soak(minutes: float, interval_s: float, warmup_s: float, demos: Path | None,
                     s.times.append(elapsed)
                     s.private.append(memory.private)
                     s.shared.append(memory.shared)
+            if warm_at is None and metrics.is_file() and len(metrics.read_text().splitlines()) >= WARM_ITERATIONS:
+                warm_at = elapsed
             if elapsed >= 60 * minutes:
                 break
             time.sleep(max(0.0, interval_s - (time.monotonic() - started - elapsed)))
     finally:
         stop_run(proc)
-    iterations = sum(1 for _ in open(folder / "run" / "metrics.jsonl")) if (folder / "run" / "metrics.jsonl").is_file() else 0
-    rows = growth_report(series, warmup_s)
-    return {"minutes": minutes, "interval_s": interval_s, "warmup_s": warmup_s, "iterations": iterations,
-            "processes": rows, "worst": rows[0] if rows else None}
+    iterations = len(metrics.read_text().splitlines()) if metrics.is_file() else 0
+    if warm_at is None:
+        raise RuntimeError(f"only {iterations} iterations in {minutes:g} min: run longer (--minutes)")
+    rows = growth_report(series, warm_at + warmup_s)
+    return {"minutes": minutes, "interval_s": interval_s, "warmup_s": warmup_s, "compared_from_s": warm_at + warmup_s,
+            "iterations": iterations, "processes": rows, "worst": rows[0] if rows else None}
 
 
 def print_report(report: dict) -> None:
     print(f"soak {report['minutes']:g} min, {report['iterations']} iterations logged, samples every "
-          f"{report['interval_s']:g} s, compared after {report['warmup_s']:g} s of warm-up; private = USS")
+          f"{report['interval_s']:g} s, compared from {report['compared_from_s']:.0f} s ({report['warmup_s']:g} s "
+          f"after the first {WARM_ITERATIONS} iterations); private = USS")
     print(f"{'last/first':>10} {'theil-sen':>9} {'typical':>8} {'private MiB':>16} {'peak':>6} {'shared':>7}  process")
     for r in report["processes"]:
         typical = "-" if r["typical_growth"] is None else f"{r['typical_growth']:+.1%}"
@@ -241,12 +252,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--minutes", type=float, default=30.0, help="sampling time after the run starts (default 30)")
     parser.add_argument("--interval", type=float, default=30.0, help="seconds between samples (default 30)")
     parser.add_argument("--warmup", type=float, default=None,
-                        help="seconds of samples left out of the comparison (default: a fifth of the run, at least 60)")
+                        help=f"seconds after the first {WARM_ITERATIONS} iterations left out of the comparison "
+                             "(default: a fifth of the run, at least 60)")
     parser.add_argument("--demos", type=Path, help="Hopper-v5 demos to use (default: record 3 into the temp folder)")
     parser.add_argument("--json", action="store_true", help="print the report as one JSON object")
     args = parser.parse_args(argv)
-    if args.minutes <= 0 or args.interval <= 0:
-        parser.error("--minutes and --interval must be positive")
+    if args.minutes <= 0 or args.interval <= 0 or (args.warmup is not None and args.warmup < 0):
+        parser.error("--minutes and --interval must be positive, --warmup not negative")
     warmup = args.warmup if args.warmup is not None else max(60.0, 12.0 * args.minutes)
     with tempfile.TemporaryDirectory(prefix="vgaifoso-soak-") as folder:
         report = soak(args.minutes, args.interval, warmup, args.demos, Path(folder))
