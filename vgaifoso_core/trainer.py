@@ -207,6 +207,9 @@ class ImitationTrainer:
         self.expert_states = expert_states.first(cfg.num_demos) if expert_states is not None else None
         self.info = RunInfo(self.demo.mean_return, random_return(cfg.env))
         self.engine = (engine_factory or SerialEngine)(cfg, self.demo, self.expert_states, self.device)
+        # The config the engine runs: on Ray its envs are the workers' (workers x envs per worker), which
+        # sets the steps per iteration, so the loop's iteration count and the saved config follow it.
+        self.cfg = cfg = self.engine.cfg
         self.listeners = list(listeners or [])  # e.g. a metrics exporter: called with each iteration's metrics
         self.iteration = 0
         self.best_normalized = -math.inf

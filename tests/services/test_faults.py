@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 import os
 import signal
+import socket
 import subprocess
 import sys
 import threading
@@ -146,9 +147,9 @@ def test_workers_killed_mid_collection_three_times(ip_demos, tmp_path, local_ray
 @pytest.mark.slow
 def test_redis_killed_and_restarted_mid_iteration(ip_demos, tmp_path, local_ray, redis_launcher):
     """SIGKILL redis-server (AOF, appendfsync always, as deployed) as an iteration starts and start it
-    again after the workers' puts have met the outage (the store clients' retry counter moves): writers
-    and readers reconnect with bounded backoff, the iteration and the run complete, and no record
-    acknowledged before the kill is lost. (With everysec this failed once
+    again once a worker's put has met the outage (its connection reached the port; the store clients'
+    retry counter moves): writers and readers reconnect with bounded backoff, the iteration and the run
+    complete, and no record acknowledged before the kill is lost. (With everysec this failed once
     in CI: Redis may hold the AOF write back for up to 2 s while a background fsync runs, and still
     replies, so a SIGKILL then loses acknowledged records.)"""
     server = redis_launcher.start(appendonly=True)
@@ -157,21 +158,26 @@ def test_redis_killed_and_restarted_mid_iteration(ip_demos, tmp_path, local_ray,
     first = t._iteration()
     store = open_store(server.url, "redis-restart", t.engine.store.capacity)
     acknowledged = len(store)
-    # Down from the iteration's start until well after the workers' puts (at the end of a collection as
-    # long as the last one), and back within the ~5 s the store clients retry for.
-    down_s = 1.5 * first["time_rollout_s"] + 0.5
-    assert down_s < 4.0, f"collection takes {first['time_rollout_s']:.1f} s: the outage would outlast the retries"
+    called: list[float] = []
 
-    def kill_and_restart():
+    def kill_until_called():
+        """Down from the iteration's start until a store client calls: the test holds the port meanwhile
+        (no Redis behind it), takes the first connection, which is a worker's put at the end of its
+        collection, drops it (the client retries), and starts Redis again."""
         server.proc.kill()
         server.proc.wait()
-        time.sleep(down_s)
+        with socket.create_server(("127.0.0.1", server.port)) as listener:
+            listener.settimeout(120)
+            connection, _ = listener.accept()
+            connection.close()
+        called.append(time.monotonic())
         server.start()
 
-    restart = later(0.0, kill_and_restart)
+    restart = later(0.0, kill_until_called)
     second = t._iteration()
     restart.join()
-    # the outage met store calls: the clients' retry path ran (the metric sums the workers' and learners')
+    assert called, "no store call met the outage"
+    # the clients' retry path ran (the metric sums the workers' and the learners' clients)
     assert second["replay_store_retries"] > first["replay_store_retries"] == 0
     lost = acknowledged + second["records_written"] - len(store)
     assert lost == 0, f"{lost} acknowledged records lost"
