@@ -13,6 +13,7 @@ import torch
 
 from conftest import tiny_config
 from test_trainer import make_trainer
+from vgaifoso_core.metric_schema import undeclared
 from vgaifoso_core.imitation import ABSORBING_REWARD_KEY, TransitionInputs, terminal_demo_transitions
 from vgaifoso_core.trainer import METRICS_FILE
 
@@ -57,6 +58,7 @@ def test_a_run_learns_the_absorbing_reward_and_ppo_bootstraps_from_it(algo, ip_d
     rows = [json.loads(line) for line in (tmp_path / "on" / METRICS_FILE).read_text().splitlines()]
     # a random pendulum policy falls within the batch, so terminal transitions were seen and D rated the loop
     assert all(r[ABSORBING_REWARD_KEY] > 0 for r in rows)
+    assert undeclared(k for r in rows for k in r) == []
 
     probe = make_trainer(algo, ip_demos, tmp_path / "probe").engine
     learner = probe.learner

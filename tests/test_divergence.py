@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import copy
 from dataclasses import replace
 
@@ -10,6 +11,7 @@ import pytest
 import torch
 
 from conftest import assert_same_tree, tiny_config
+from vgaifoso_core.metric_schema import undeclared
 from vgaifoso_core.checkpoint import load_checkpoint
 from vgaifoso_core.config import PPOConfig
 from vgaifoso_core.demos import StatesPurpose, load_demo_video, load_expert_states
@@ -82,6 +84,7 @@ def test_a_diverging_learner_stops_the_run_with_the_last_good_checkpoint(learner
     assert "--resume" in str(info.value) and str(tmp_path) in str(info.value)
     rows = [line for line in (tmp_path / "metrics.jsonl").read_text().splitlines()]
     assert len(rows) == 2 and all(f'"{skipped_key}": 1.0' in row for row in rows)
+    assert undeclared(k for row in rows for k in json.loads(row)) == []
     tree = load_checkpoint(tmp_path / "checkpoint.pt")
     assert tree["iteration"] == 2
     leaves = []

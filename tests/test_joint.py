@@ -14,6 +14,7 @@ import torch
 
 from conftest import tiny_config
 from test_trainer import make_trainer
+from vgaifoso_core.metric_schema import undeclared
 from vgaifoso_core.config import DiscriminatorConfig, ObserverConfig
 from vgaifoso_core.discriminator import Discriminator
 from vgaifoso_core.divergence import SKIPPED
@@ -86,6 +87,7 @@ def test_a_serial_run_trains_jointly(ip_demos, tmp_path):
     trainer.run()
     rows = [json.loads(line) for line in (tmp_path / METRICS_FILE).read_text().splitlines()]
     assert all(np.isfinite(r["joint_loss"]) and r["joint_observer_mse"] > 0 for r in rows)
+    assert undeclared(k for r in rows for k in r) == []
 
 
 def test_the_option_is_refused_where_it_cannot_work(ip_demos, tmp_path):

@@ -11,6 +11,7 @@ import pytest
 import torch
 
 from conftest import tiny_config
+from vgaifoso_core.metric_schema import undeclared
 from vgaifoso_core.config import ConfigError, ObserverConfig, from_dict, validate
 from vgaifoso_core.demos import StatesPurpose, load_demo_video, load_expert_states
 from vgaifoso_core.observer import StateObserver
@@ -82,3 +83,4 @@ def test_a_run_with_weighted_expert_draws_logs_the_uncertainty(ip_demos, tmp_pat
         assert row["observer_disagreement_expert"] > 0 and row["observer_disagreement_imitator"] > 0
         assert 0 < row["discriminator_expert_effective_fraction"] <= 1
         assert np.isfinite(row["discriminator_loss"])
+    assert undeclared(k for r in rows for k in r) == []

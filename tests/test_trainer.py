@@ -16,6 +16,7 @@ from vgaifoso_core.algorithms import ALGORITHMS
 from vgaifoso_core.demos import ExpertStates, StatesPurpose, load_demo_video, load_expert_states
 from vgaifoso_core.sweep_spec import RunStatus, run_status
 from vgaifoso_core.faults import EngineFault, RunStopped
+from vgaifoso_core.metric_schema import undeclared
 from vgaifoso_core.trainer import METRICS_FILE, ImitationTrainer, load_run_policy
 
 
@@ -113,6 +114,7 @@ def test_every_algorithm_runs_and_writes_its_folder(algo, ip_demos, tmp_path):
     assert [r["env_steps"] for r in rows] == [256, 512]
     assert all(np.isfinite(r["normalized_return"]) for r in rows)
     assert all("ppo_policy_loss" in r for r in rows)
+    assert undeclared(k for r in rows for k in r) == []  # every key the serial engine writes is in the schema
     if algo in ("vgaifo-so", "gaifo", "vgaifo"):
         assert 0.0 <= rows[-1]["discriminator_accuracy"] <= 1.0
     if algo == "vgaifo-so":

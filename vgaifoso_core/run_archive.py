@@ -22,7 +22,7 @@ import shutil
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
-from . import strict_json
+from . import metric_schema, strict_json
 from .phase_times import PHASES_FILE, phase_totals
 from .sweep_spec import CONFIG_FILE, METRICS_FILE, SUMMARY_FILE
 
@@ -30,9 +30,9 @@ ARCHIVE_DIR = "runs"
 # In every archive: what it is. A folder at DIR/runs without it (the user's own run folders, for a
 # report written with --out at the repository's root) is never read as an archive, nor replaced.
 MARKER_FILE = "report_archive.json"
-# What the report reads of a metrics row, the evaluations' spread, and D's accuracy (the results notes cite it).
-ARCHIVED_KEYS = ("iteration", "env_steps", "wall_time_s", "normalized_return", "eval_mean_return", "eval_std_return",
-                 "observer_l2_error_expert", "discriminator_accuracy")
+# What the report reads of a metrics row (the schema's `archived` keys): its counters, the evaluations
+# and their spread, the observer's error on the expert's states and D's accuracy (the results notes cite them).
+ARCHIVED_KEYS = metric_schema.ARCHIVED_KEYS
 MAX_SLUG = 96  # a variant's part of an archived folder's name, well under the file systems' 255
 SIGNIFICANT_DIGITS = 6  # the report prints 3 decimals; 6 significant digits keep them and halve the bytes
 

@@ -25,10 +25,11 @@ from .config import TrainConfig
 from .demos import DemoVideo, ExpertStates
 from .envs import PairedEnv
 from .evaluation import FINAL_EVAL_KEY, held_out_evaluation, held_out_summary, random_return, run_episodes
-from .divergence import SKIPPED, TrainingDiverged
+from .divergence import TrainingDiverged
 from .algorithms import algorithm
 from .faults import EngineFault, RunStopped
 from .imitation import ABSORBING_REWARD_KEY, ObserverRole, make_reward_model
+from .metric_schema import SKIP_REASON_KEYS, SKIPPED_KEYS, progress_parts
 from .phase_times import discriminator_seconds
 from .ppo import Policy, PPOLearner
 from .replay import PairedReplay, observer_fifo_capacity
@@ -154,11 +155,6 @@ def rollout_metrics(finished_episodes: list[tuple[float, int]], frames_rendered:
         out["train_episode_true_return"] = float(np.mean([r for r, _ in finished_episodes]))
         out["train_episode_length"] = float(np.mean([n for _, n in finished_episodes]))
     return out
-
-
-SKIPPED_KEYS = {learner: f"{prefix}_{SKIPPED}" for learner, prefix in
-                (("observer", "observer"), ("discriminator", "discriminator"), ("policy", "ppo"))}
-"""Per learner, the metrics key that says its update of the iteration was undone."""
 
 
 def learner_throughput(cfg: TrainConfig, metrics: dict[str, float]) -> dict[str, float]:
@@ -328,7 +324,7 @@ class ImitationTrainer:
             self.consecutive_skipped = 0
             return
         self.consecutive_skipped += 1
-        reasons = "; ".join(str(metrics.get(SKIPPED_KEYS[learner].replace(SKIPPED, "skip_reason"), "?"))
+        reasons = "; ".join(str(metrics.get(SKIP_REASON_KEYS[learner], "?"))
                             for learner in skipped)
         self.log(f"iteration {self.iteration}: undid the {', '.join(skipped)} update ({reasons}); "
                  f"{self.consecutive_skipped} in a row of at most {self.cfg.max_consecutive_skipped_updates}")
@@ -345,13 +341,7 @@ class ImitationTrainer:
         elapsed = self.elapsed_before + time.time() - self.start_time
         rate = m["env_steps"] / max(elapsed, 1e-9)
         eta = (cfg.num_iterations * cfg.batch_steps - m["env_steps"]) / max(rate, 1e-9)
-        parts = [f"it {self.iteration}/{cfg.num_iterations}", f"steps {m['env_steps']}"]
-        if "normalized_return" in m:
-            parts.append(f"norm {m['normalized_return']:.3f} (return {m['eval_mean_return']:.1f})")
-        if "discriminator_accuracy" in m:
-            parts.append(f"D acc {m['discriminator_accuracy']:.2f}")
-        if "observer_l2_error_expert" in m:
-            parts.append(f"obs L2 expert {m['observer_l2_error_expert']:.3f}")
+        parts = [f"it {self.iteration}/{cfg.num_iterations}", f"steps {m['env_steps']}", *progress_parts(m)]
         parts += [f"{rate:.0f} steps/s", f"elapsed {_fmt_duration(elapsed)}", f"eta {_fmt_duration(eta)}"]
         self.log(" | ".join(parts))
 

@@ -213,6 +213,12 @@ def test_stop_frees_the_port(exporter):
     exporter.stop()  # idempotent
 
 
+def test_every_key_the_exporter_maps_is_in_the_metrics_schema():
+    from vgaifoso_core.metric_schema import undeclared
+    mapped = [*m._CUMULATIVE_COUNTERS, *m._PER_ITERATION_COUNTERS, *m._GAUGES, *m._PHASE_KEYS, "worker_0_version_lag"]
+    assert undeclared(mapped) == []
+
+
 def test_the_exporter_module_stays_light():
     """The dashboard generator and the exporter import it; neither needs torch or MuJoCo loaded."""
     code = "import sys, services.metrics; print(sorted({'torch', 'mujoco', 'ray'} & set(sys.modules)))"
