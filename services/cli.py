@@ -108,8 +108,12 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = core_cli.build_parser()
-    train = next(a for a in parser._subparsers._group_actions[0].choices.values() if a.prog.endswith(" train"))
+    return core_cli.build_parser(extend=_service_commands)
+
+
+def _service_commands(subcommands) -> None:
+    """The Ray runtime's flags on `train`, and the `sweep` command."""
+    train = subcommands.choices["train"]
     group = train.add_argument_group("runtime (Ray)")
     group.add_argument("--serial", action="store_true", default=None,
                        help="run in this one process, without Ray (a resumed run: as it ran before)")
@@ -126,8 +130,7 @@ def build_parser() -> argparse.ArgumentParser:
     train.set_defaults(func=cmd_train)
     from . import sweep
 
-    sweep.add_parser(parser._subparsers._group_actions[0])
-    return parser
+    sweep.add_parser(subcommands)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -56,6 +56,7 @@ from vgaifoso_core.config import RANGES
 from vgaifoso_core.inputs import PASSWORD_ENV, redacted, redis_url
 
 from .actors import FORWARDED_ENV
+from .commands import train_command
 
 UPLOAD_EXCLUDES = ("/.git", "/.venv", "/venv", "/runs", "/.env", "/build", "/dist", "/.cache", "/.pytest_cache", "/tmp",
                    "__pycache__", "*.pyc", "*.egg-info", "MUJOCO_LOG.TXT")
@@ -194,15 +195,11 @@ class SubmitSettings:
 def train_argv(s: SubmitSettings) -> list[str]:
     """The job's entrypoint: `vgaifoso train` with only the flags that are set (no --address: the
     driver finds the cluster through the RAY_ADDRESS the job server gives it)."""
-    argv = ["vgaifoso", "train"]
-    optional = (("--config", s.config), ("--algo", s.algo), ("--env", s.env), ("--total-steps", s.total_steps),
-                ("--seed", s.seed), ("--replay", s.replay), ("--out", s.out))
-    for flag, value in optional:
-        if value is not None:
-            argv += [flag, str(value)]
-    argv += ["--workers", str(s.workers), "--envs-per-worker", str(s.envs_per_worker),
-             "--metrics-host", s.metrics_host, "--metrics-port", str(s.metrics_port)]
-    return argv + list(s.extra_args)
+    return train_command(["vgaifoso"], [
+        ("--config", s.config), ("--algo", s.algo), ("--env", s.env), ("--total-steps", s.total_steps),
+        ("--seed", s.seed), ("--replay", s.replay), ("--out", s.out), ("--workers", s.workers),
+        ("--envs-per-worker", s.envs_per_worker), ("--metrics-host", s.metrics_host), ("--metrics-port", s.metrics_port),
+    ], extra=s.extra_args)
 
 
 def runtime_env(s: SubmitSettings) -> dict:

@@ -35,6 +35,8 @@ from vgaifoso_core import config as config_mod
 from vgaifoso_core import inputs
 from vgaifoso_core.config import CPUS_ENV
 from vgaifoso_core.run_lock import busy_message
+
+from .commands import train_command
 from vgaifoso_core.sweep_spec import (LOG_FILE, SUMMARY_FILE, SWEEP_CONFIG_FILE, PlannedRun, RunStatus, SpecError,
                                       SweepSpec, load_spec, move_aside_partial, plan_runs)
 
@@ -50,13 +52,14 @@ def _say(line: str) -> None:
 
 def train_argv(run: PlannedRun, demos: Path | None) -> list[str]:
     """The command that starts or resumes this run (resumed in the engine mode it ran in)."""
-    base = [sys.executable, "-m", "services.cli", "train"]
+    program = [sys.executable, "-m", "services.cli"]
     if run.status is RunStatus.INTERRUPTED:
-        return base + (["--serial"] if run.engine in (None, "serial") else []) + ["--resume", str(run.run_dir)]
+        return train_command(program, [("--resume", run.run_dir)],
+                             switches=["--serial"] if run.engine in (None, "serial") else [])
     if demos is None:
         raise ValueError(f"{run.name}: no demo file")
-    return base + ["--serial", "--config", str(run.run_dir / SWEEP_CONFIG_FILE), "--demos", str(demos),
-                   "--out", str(run.run_dir)]
+    return train_command(program, [("--config", run.run_dir / SWEEP_CONFIG_FILE), ("--demos", demos),
+                                   ("--out", run.run_dir)], switches=["--serial"])
 
 
 def _die_with_parent() -> None:  # pragma: no cover - runs in the child between fork and exec

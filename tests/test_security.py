@@ -428,9 +428,7 @@ def test_metrics_exporter_defaults_to_loopback():
     from services.cli import build_parser
     from services.metrics import MetricsExporter
 
-    train = build_parser()._subparsers._group_actions[0].choices["train"]
-    defaults = {a.dest: a.default for a in train._actions}
-    assert defaults["metrics_host"] == "127.0.0.1"
+    assert build_parser().parse_args(["train"]).metrics_host == "127.0.0.1"
     assert inspect.signature(MetricsExporter.start_http).parameters["host"].default == "127.0.0.1"
     exporter = MetricsExporter(run="r", algo="vgaifo-so", env="InvertedPendulum-v5")
     exporter.start_http()

@@ -12,6 +12,7 @@ import io
 import json
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
 
@@ -412,7 +413,9 @@ def cmd_report(args: argparse.Namespace) -> int:
 # -- parser --------------------------------------------------------------------------------------
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(extend: Callable[[argparse._SubParsersAction], None] | None = None) -> argparse.ArgumentParser:
+    """The core commands; `extend(subcommands)` adds or grows commands (the service adds its runtime
+    flags to `train`, and `sweep`), through the subcommands' public `choices` and `add_parser`."""
     p = inputs.OneLineParser(prog="vgaifoso", description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="command", required=True)
 
@@ -510,6 +513,8 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--drop-archived", action="store_true",
                     help="let runs archived in OUT/runs before, and not among RUN_DIRs, go (default: refuse)")
     rp.set_defaults(func=cmd_report)
+    if extend is not None:
+        extend(sub)
     return p
 
 

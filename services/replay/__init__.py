@@ -6,11 +6,11 @@
 """
 
 from .embedded import EmbeddedStore
+from .factory import open_store
 from .records import SCHEMA_VERSION, RecordError, StepRecord, decode_record, encode_record
 from .redis_store import RedisStore
 from .store import (
     Key, ReplayStore, StackBatch, StoreAuthError, StoreError, StoreFullError, StoreUnavailableError,
-    open_store,
 )
 
 __all__ = [

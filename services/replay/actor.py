@@ -14,7 +14,8 @@ import numpy as np
 import ray
 
 from .embedded import EmbeddedStore
-from .store import ReplayStore, open_store
+from .factory import open_store
+from .store import ReplayStore
 
 
 @ray.remote(num_cpus=0)

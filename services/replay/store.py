@@ -16,7 +16,6 @@ from typing import NamedTuple, TypeVar
 
 import numpy as np
 
-from vgaifoso_core.inputs import redacted
 from vgaifoso_core.replay import uniform_ranks  # noqa: F401  (re-exported: the stores sample with it)
 
 from .records import StepRecord
@@ -205,23 +204,3 @@ class ReplayStore(ABC):
 def check_sample_args(n: int, stack: int) -> None:
     if n < 1 or stack < 1:
         raise ValueError(f"n and stack must be >= 1, got n={n}, stack={stack}")
-
-
-def open_store(spec: str | None, run_id: str, capacity: int, **options: object) -> ReplayStore:
-    """The store a run's config names: None or "embedded" (in process), or a Redis URL
-    "redis://[:password@]host:port/db" ("rediss://" for TLS); options go to RedisStore."""
-    if spec is None or spec == "embedded":
-        from .embedded import EmbeddedStore
-
-        if options:
-            raise ValueError(f"the embedded store takes no options, got {sorted(options)}")
-        return EmbeddedStore(capacity, run_id)
-    if isinstance(spec, str) and spec.startswith(("redis://", "rediss://")):
-        from .redis_store import RedisStore
-
-        return RedisStore(spec, run_id, capacity, **options)  # type: ignore[arg-type]
-    shown = redacted(spec) if isinstance(spec, str) else repr(spec)
-    raise ValueError(
-        f"replay store spec {shown!r} not understood; use None or 'embedded' (in process), "
-        "or 'redis://[:password@]host:port/db' ('rediss://' for TLS)"
-    )
