@@ -41,6 +41,29 @@ def dimension_table(pred: np.ndarray, true: np.ndarray) -> list[tuple[float, flo
     return [(float(np.abs(pred[:, j] - true[:, j]).mean()), float(true[:, j].std())) for j in range(true.shape[1])]
 
 
+def rank_correlation(a: np.ndarray, b: np.ndarray) -> float:
+    """Spearman's rho (ranks' Pearson correlation; no ties expected in float data)."""
+    ra, rb = np.argsort(np.argsort(a)), np.argsort(np.argsort(b))
+    return float(np.corrcoef(ra, rb)[0, 1])
+
+
+def print_disagreement(observer: StateObserver, imitator_stacks, imitator_true, demo, expert_true) -> None:
+    """Whether the heads' spread marks the frames the observer misreads: its quantiles on both sides,
+    and its rank correlation with the per-frame error on the expert's frames (what the spread is for)."""
+    imitator = [observer.read(stacks_to_channels(k)) for k in imitator_stacks]
+    u_imitator = np.concatenate([r.disagreement for r in imitator])
+    err_imitator = np.linalg.norm(np.concatenate([r.states for r in imitator]) - imitator_true, axis=1)
+    expert = observer.read(stacks_to_channels(demo.stacks(np.arange(demo.num_frames))))
+    err_expert = np.linalg.norm(expert.states - expert_true, axis=1)
+    q = lambda u: " ".join(f"{v:.2e}" for v in np.quantile(u, (0.1, 0.5, 0.9)))  # noqa: E731
+    print(f"\nheads' disagreement (q10 q50 q90): imitator {q(u_imitator)}; expert {q(expert.disagreement)}")
+    print(f"  rank correlation with the frame's L2 error: imitator {rank_correlation(u_imitator, err_imitator):.2f}, "
+          f"expert {rank_correlation(expert.disagreement, err_expert):.2f}")
+    worst = err_expert > np.quantile(err_expert, 0.75)
+    print(f"  expert frames in the worst-read quarter: median disagreement {np.median(expert.disagreement[worst]):.2e}, "
+          f"the rest {np.median(expert.disagreement[~worst]):.2e}")
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("run_dir", type=Path)
@@ -78,6 +101,9 @@ def main() -> None:
     for j, ((ei, si), (ee, se)) in enumerate(zip(dimension_table(imitator_pred, imitator_true),
                                                dimension_table(demo_pred, expert.states))):
         print(f"{j:4d} | {ei:14.3f} {si:12.3f} | {ee:12.3f} {se:10.3f}")
+
+    if observer.heads > 1:
+        print_disagreement(observer, [k for _, k in episodes], imitator_true, demo, expert.states)
 
     print("\nreward -log D_imitator on (s_hat, s_hat'), imitator episodes by steps before the end:")
     start = 0

@@ -7,6 +7,7 @@ import torch
 
 from vgaifoso_core.losses import (behaviour_weights, discriminator_loss, effective_sample_fraction, ensemble_observer_loss,
                                   expert_sampling_probabilities, gradient_penalty, head_disagreement, imitation_reward,
+                                  novelty_bonus,
                                   observer_loss, ppo_policy_loss, ppo_value_loss, tcn_reward, triplet_loss)
 
 
@@ -124,3 +125,9 @@ def test_expert_sampling_probabilities_by_hand():
     # Kish: uniform -> 1; (1/2, 1/2, 0, 0) -> 2 effective of 4
     assert effective_sample_fraction(np.full(4, 0.25)) == pytest_approx(1.0)
     assert effective_sample_fraction(np.array([0.5, 0.5, 0.0, 0.0])) == pytest_approx(0.5)
+
+
+def test_novelty_bonus_by_hand():
+    u = np.array([0.5, 1.0, 2.0, 50.0])  # median reference 1: 0.5, 1, 2, capped at 10
+    assert novelty_bonus(u, 1.0, 0.2).tolist() == pytest_approx([0.1, 0.2, 0.4, 2.0])
+    assert novelty_bonus(u, 0.0, 0.2).tolist() == [0.0] * 4

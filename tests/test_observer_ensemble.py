@@ -63,6 +63,8 @@ def test_confidence_weighting_needs_heads_and_vgaifo_so():
     gaifo = tiny_config("gaifo")
     with pytest.raises(ConfigError, match="observer.expert_confidence.*gaifo"):
         validate(replace(gaifo, observer=replace(gaifo.observer, ensemble_heads=3, expert_confidence=1.0)))
+    with pytest.raises(ConfigError, match="observer.novelty_bonus.*ensemble_heads"):
+        validate(replace(base, observer=replace(base.observer, novelty_bonus=0.1)))
     with pytest.raises(ConfigError, match="observer.joint_weight"):
         validate(replace(base, observer=replace(base.observer, ensemble_heads=3, joint_weight=0.5)))
     with pytest.raises(ConfigError, match="observer.ensemble_heads"):
@@ -73,7 +75,7 @@ def test_a_run_with_weighted_expert_draws_logs_the_uncertainty(ip_demos, tmp_pat
     """Serial VGAIfO-SO with 3 heads and confidence weighting: the disagreement on the expert's and
     the imitator's frames and D's effective share of expert draws land in every metrics row."""
     cfg = tiny_config("vgaifo-so")
-    cfg = replace(cfg, observer=replace(cfg.observer, ensemble_heads=3, expert_confidence=2.0))
+    cfg = replace(cfg, observer=replace(cfg.observer, ensemble_heads=3, expert_confidence=2.0, novelty_bonus=0.2))
     video = load_demo_video(ip_demos, expect=cfg.env)
     states = load_expert_states(ip_demos, video, StatesPurpose.OBSERVER_ANALYSIS)
     ImitationTrainer(cfg, video, states, tmp_path, log=lambda _line: None).run()
@@ -82,5 +84,7 @@ def test_a_run_with_weighted_expert_draws_logs_the_uncertainty(ip_demos, tmp_pat
     for row in rows:
         assert row["observer_disagreement_expert"] > 0 and row["observer_disagreement_imitator"] > 0
         assert 0 < row["discriminator_expert_effective_fraction"] <= 1
+        # the bonus is 0.2 at the median, capped at 10x: its mean lies between
+        assert 0.0 < row["imitation_novelty_bonus_mean"] <= 2.0
         assert np.isfinite(row["discriminator_loss"])
     assert undeclared(k for r in rows for k in r) == []

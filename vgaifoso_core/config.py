@@ -66,7 +66,7 @@ RANGES: dict[str, Range] = {
     "observer.batch_size": _BATCH, "observer.fifo_capacity": Range(1, 10**9), "observer.augment_shift": Range(0, 64),
     "observer.expert_transitions_per_iteration": _BATCH, "observer.analysis_frames": _BATCH,
     "observer.joint_weight": Range(0.0, 1e6), "observer.ensemble_heads": Range(1, 64),
-    "observer.expert_confidence": Range(0.0, 16.0),
+    "observer.expert_confidence": Range(0.0, 16.0), "observer.novelty_bonus": Range(0.0, 1e3),
     "discriminator.hidden_sizes": _WIDTH, "discriminator.learning_rate": _RATE,
     "discriminator.epochs": Range(1, 10**4), "discriminator.batch_size": _BATCH,
     "discriminator.gradient_penalty": Range(0.0, 1e6), "discriminator.warmup_iterations": Range(0, 10**7),
@@ -228,6 +228,11 @@ class ObserverConfig:
     # that iteration, so D learns most from the expert frames the observer reads as well as the
     # imitator's, least from those it extrapolates on. 0: uniform draws, as in the paper.
     expert_confidence: float = 0.0
+    # Exploration by disagreement (needs ensemble_heads > 1): the imitator's reward per step gains
+    # novelty_bonus x min(u / u_ref, 10), u the heads' disagreement on the step's next frame and u_ref its
+    # median over the iteration's frames, so that poses the observer reads least surely pay more and
+    # the imitator's frames come to cover more of what the expert's video shows. 0: the paper's reward.
+    novelty_bonus: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -428,6 +433,10 @@ def validate(cfg: TrainConfig) -> None:
          f"trains a state observer with its discriminator (vgaifo-so), not {cfg.algo}; set it to 0 for this algorithm"),
         (cfg.observer.joint_weight == 0 or cfg.observer.ensemble_heads == 1, "observer.joint_weight",
          "trains the observer's single head through D: set observer.ensemble_heads to 1 with it"),
+        (cfg.observer.novelty_bonus == 0 or cfg.observer.ensemble_heads > 1, "observer.novelty_bonus",
+         "pays for the disagreement of the observer's heads: set observer.ensemble_heads to 2 or more"),
+        (cfg.observer.novelty_bonus == 0 or cfg.algo == "vgaifo-so", "observer.novelty_bonus",
+         f"adds to VGAIfO-SO's reward, not {cfg.algo}'s; set it to 0 for this algorithm"),
         (cfg.observer.expert_confidence == 0 or cfg.observer.ensemble_heads > 1, "observer.expert_confidence",
          "weighs expert frames by the disagreement of the observer's heads: set observer.ensemble_heads to 2 or more"),
         (cfg.observer.expert_confidence == 0 or cfg.algo == "vgaifo-so", "observer.expert_confidence",

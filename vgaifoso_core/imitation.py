@@ -25,7 +25,7 @@ from .envs import env_time_limit
 from .frames import FrameSource
 from .joint import joint_steps
 from .networks import INFERENCE_CHUNK
-from .losses import effective_sample_fraction, expert_sampling_probabilities
+from .losses import effective_sample_fraction, expert_sampling_probabilities, novelty_bonus
 from .observer import ObserverReading, StateObserver, mean_l2_error
 from .replay import PairedReplay
 from .seeding import RoleSeeds, learner_threads, torch_threads
@@ -266,6 +266,7 @@ class VGAIfOSOReward(RewardModel):
         self.expert_t, self.expert_t1 = demo.transitions()
         self.expert_terminal = terminal_demo_transitions(np.asarray(demo.episode_lengths), time_limit)
         self._imitator_inputs: np.ndarray | None = None
+        self._novelty: np.ndarray | None = None  # observer.novelty_bonus, per transition of the last update
 
     def update(self, batch, rng, generator):
         t0 = time.perf_counter()
@@ -288,6 +289,10 @@ class VGAIfOSOReward(RewardModel):
         expert_hat = expert_reading.states
         _, expert_inputs = self.inputs.rows(expert_hat[0], expert_hat[1], self.expert_terminal[pick])
         expert_p = self._expert_probabilities(imitator_reading, expert_reading, self.expert_terminal[pick], metrics)
+        if self.cfg.observer.novelty_bonus > 0:
+            u_next = imitator_reading.disagreement[1]
+            self._novelty = novelty_bonus(u_next, float(np.median(u_next)), self.cfg.observer.novelty_bonus)
+            metrics["imitation_novelty_bonus_mean"] = float(self._novelty.mean())
         t2 = time.perf_counter()
         if self.train_discriminator:
             d_metrics = self.discriminator.update(imitator_train, expert_inputs, rng, generator, expert_p)
@@ -324,7 +329,8 @@ class VGAIfOSOReward(RewardModel):
 
     def rewards(self, batch):
         assert self._imitator_inputs is not None and len(self._imitator_inputs) == len(batch), "update() first"
-        return self.discriminator.rewards(self._imitator_inputs)
+        rewards = self.discriminator.rewards(self._imitator_inputs)
+        return rewards if self._novelty is None else rewards + self._novelty
 
     def state_dict(self):
         return {"observer": self.observer.state_dict(), "discriminator": self.discriminator.state_dict()}

@@ -129,6 +129,19 @@ def expert_sampling_probabilities(disagreement_expert: np.ndarray, reference: fl
     return weights / total
 
 
+NOVELTY_CAP = 10.0
+"""The most a step's disagreement counts, in multiples of the iteration's median."""
+
+
+def novelty_bonus(disagreement: np.ndarray, reference: float, coef: float) -> np.ndarray:
+    """coef x min(u / reference, NOVELTY_CAP) per step: 1 x coef at the median disagreement; 0 when
+    the reference is 0 (the heads agree everywhere, nothing is novel)."""
+    u = np.asarray(disagreement, dtype=np.float64)
+    if reference <= 0:
+        return np.zeros_like(u)
+    return coef * np.minimum(u / reference, NOVELTY_CAP)
+
+
 def effective_sample_fraction(probabilities: np.ndarray) -> float:
     """Kish's effective sample size over N, for draws with these probabilities: 1 when uniform,
     1/N when one item takes them all."""

@@ -87,6 +87,8 @@ SCHEMA: tuple[MetricKey, ...] = (
     _k("replay_store_retries", "retries", "total", "replay", "store calls retried after a lost connection"),
     # the imitator's episodes and rewards
     _k("imitation_reward_mean", "reward", "value", "trainer", "mean imitation reward of the iteration's transitions"),
+    _k("imitation_novelty_bonus_mean", "reward", "value", "observer",
+       "mean exploration bonus per step from the observer's disagreement (observer.novelty_bonus)"),
     _k("train_episode_true_return", "reward", "value", "rollout",
        "mean true return of the training episodes that ended (read for the report only, never learned from)"),
     _k("train_episode_length", "steps", "value", "rollout", "mean length of the training episodes that ended"),
