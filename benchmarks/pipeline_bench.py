@@ -31,7 +31,7 @@ import numpy as np
 import torch
 
 from vgaifoso_core import config as config_mod
-from vgaifoso_core.cli import default_demos
+from vgaifoso_cli.commands import default_demos
 from vgaifoso_core.config import TrainConfig
 from vgaifoso_core.demos import StatesPurpose, load_demo_video, load_expert_states
 from vgaifoso_core.discriminator import Discriminator

@@ -13,7 +13,7 @@ import argparse
 import numpy as np
 
 from vgaifoso_core.envs import play_episodes
-from vgaifoso_core.experts import load_expert
+from vgaifoso_demonstrators.experts import load_expert
 from vgaifoso_core.trainer import load_run_policy
 
 

@@ -16,7 +16,7 @@ import numpy as np
 from vgaifoso_core.config import EnvConfig
 from vgaifoso_core.demos import load_demo_video
 from vgaifoso_core.envs import PairedEnv, play_episode
-from vgaifoso_core.experts import load_expert
+from vgaifoso_demonstrators.experts import load_expert
 from vgaifoso_core.paths import experts_dir
 
 

@@ -14,8 +14,8 @@ import argparse
 
 import numpy as np
 
-from vgaifoso_core.report import RunRecord, find_runs
-from vgaifoso_core.stats import spearman
+from vgaifoso_reporting.report import RunRecord, find_runs
+from vgaifoso_experiments.stats import spearman
 
 
 def paired(run: RunRecord) -> list[tuple[int, float, float]]:

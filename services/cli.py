@@ -21,7 +21,7 @@ from collections.abc import Mapping
 from pathlib import Path
 from urllib.parse import quote
 
-from vgaifoso_core import cli as core_cli
+from vgaifoso_cli import commands as core_cli
 from vgaifoso_core import inputs
 from vgaifoso_core.inputs import PASSWORD_ENV, UsageError
 

@@ -1,7 +1,7 @@
 """`vgaifoso sweep SPEC.toml`: run a grid of trainings, in parallel on Ray, resuming what was cut off.
 
 Each run is one `vgaifoso train --serial` process (deterministic, one core) writing its own folder
-`<root>/<env>/<algo>/demos<k>/seed<s>` (vgaifoso_core/sweep_spec.py plans them and documents the spec).
+`<root>/<env>/<algo>/demos<k>/seed<s>` (vgaifoso_experiments/sweep_spec.py plans them and documents the spec).
 Whole runs are the unit of parallelism: on Ray (a local one by default, or `--address` /
 $RAY_ADDRESS) each run is a task of `cpus_per_run` CPUs (and `gpus_per_run` GPUs) that runs the
 train command as a subprocess, at most as many at once as the cluster fits (`--parallel N` caps
@@ -34,10 +34,10 @@ from pathlib import Path
 from vgaifoso_core import config as config_mod
 from vgaifoso_core import inputs
 from vgaifoso_core.config import CPUS_ENV
-from vgaifoso_core.run_lock import busy_message
+from vgaifoso_experiments.run_lock import busy_message
 
 from .commands import train_command
-from vgaifoso_core.sweep_spec import (LOG_FILE, SUMMARY_FILE, SWEEP_CONFIG_FILE, PlannedRun, RunStatus, SpecError,
+from vgaifoso_experiments.sweep_spec import (LOG_FILE, SUMMARY_FILE, SWEEP_CONFIG_FILE, PlannedRun, RunStatus, SpecError,
                                       SweepSpec, load_spec, move_aside_partial, plan_runs)
 
 LOCK_FILE = ".sweep.lock"
@@ -180,7 +180,7 @@ def prepare(jobs: Sequence[Job], log: Callable[[str], None]) -> None:
     starts (runs starting together would otherwise wait on each other's recording, in turn on the
     cache's lock), and each env's random return is measured into the cache for the same reason. A run
     whose demos cannot be had fails alone."""
-    from vgaifoso_core.cli import default_demos
+    from vgaifoso_cli.commands import default_demos
     from vgaifoso_core.evaluation import random_return
 
     demos_for: dict[str, Path | Exception] = {}

@@ -27,7 +27,7 @@ def ip_demos(tmp_path_factory) -> Path:
     """Three rendered demos of the shipped InvertedPendulum-v5 expert, 64x64, with the states file."""
     from vgaifoso_core.config import EnvConfig
     from vgaifoso_core.demos import save_demos
-    from vgaifoso_core.experts import load_expert, record_demos
+    from vgaifoso_demonstrators.experts import load_expert, record_demos
 
     expert = load_expert("InvertedPendulum-v5")
     video, states = record_demos(expert.act, EnvConfig(), episodes=3, seed=11)

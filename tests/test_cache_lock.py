@@ -15,7 +15,7 @@ from pathlib import Path
 
 import pytest
 
-from vgaifoso_core import cli as core_cli
+from vgaifoso_cli import commands as core_cli
 from vgaifoso_core.config import EnvConfig
 from vgaifoso_core.demos import StatesPurpose, load_demo_video, load_expert_states, states_path_for
 from vgaifoso_core.evaluation import RANDOM_RETURNS_FILE, random_return, random_return_key

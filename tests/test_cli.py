@@ -13,13 +13,13 @@ import pytest
 
 from vgaifoso_core.demos import states_path_for
 from vgaifoso_core.evaluation import HELD_OUT_FIRST_SEED
-from vgaifoso_core.run_lock import hold_run_lock
+from vgaifoso_experiments.run_lock import hold_run_lock
 
 REPO = Path(__file__).resolve().parent.parent
 
 
 def vgaifoso(*args: str, check: bool = True) -> subprocess.CompletedProcess:
-    proc = subprocess.run([sys.executable, "-m", "vgaifoso_core.cli", *args], capture_output=True, text=True,
+    proc = subprocess.run([sys.executable, "-m", "vgaifoso_cli.commands", *args], capture_output=True, text=True,
                           cwd=REPO, timeout=600)
     if check and proc.returncode != 0:
         raise AssertionError(f"exit {proc.returncode}\n{proc.stderr[-3000:]}")
@@ -149,7 +149,7 @@ def test_a_native_crash_after_the_command_started_prints_the_python_stack():
     """The CLI turns faulthandler on: a segfault in native code (here a read of address 0) leaves the Python
     stack on stderr, not a bare "Segmentation fault"."""
     crash = ("import ctypes, sys\n"
-             "from vgaifoso_core.cli import main\n"
+             "from vgaifoso_cli.commands import main\n"
              "try:\n    main(['--help'])\nexcept SystemExit:\n    pass\n"
              "def read_null():\n    ctypes.string_at(0)\n"
              "read_null()\n")

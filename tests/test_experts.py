@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from vgaifoso_core.experts import evaluate_expert, load_expert
+from vgaifoso_demonstrators.experts import evaluate_expert, load_expert
 from vgaifoso_core.paths import experts_dir
 
 SHIPPED = sorted(d.name for d in experts_dir().iterdir() if (d / "expert.json").is_file())

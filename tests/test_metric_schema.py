@@ -5,7 +5,7 @@ tests/services/test_ray_runtime.py and the option tests.)"""
 from __future__ import annotations
 
 from vgaifoso_core import metric_schema as schema
-from vgaifoso_core.run_archive import ARCHIVED_KEYS
+from vgaifoso_experiments.run_archive import ARCHIVED_KEYS
 
 
 def test_each_key_once_with_a_known_kind_and_producer():

@@ -28,7 +28,7 @@ EPISODES = 10  # configs/main.toml trains on 10 demos
 
 
 def vgaifoso(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "vgaifoso_core.cli", *args], capture_output=True, text=True,
+    return subprocess.run([sys.executable, "-m", "vgaifoso_cli.commands", *args], capture_output=True, text=True,
                           cwd=REPO, timeout=600)
 
 
@@ -96,7 +96,7 @@ def collect(dataset_id: str, env_id: str, seeds: list[int | None], act: Callable
 
 @pytest.fixture(scope="module")
 def expert_act():
-    from vgaifoso_core.experts import load_expert
+    from vgaifoso_demonstrators.experts import load_expert
 
     return load_expert(IP).act
 
@@ -111,7 +111,7 @@ def expert_dataset(expert_act) -> str:
 @pytest.fixture(scope="module")
 def own_recording(tmp_path_factory, expert_act) -> Path:
     """Our own recording of the same expert, episodes and seeds."""
-    from vgaifoso_core.experts import record_demos
+    from vgaifoso_demonstrators.experts import record_demos
 
     path = tmp_path_factory.mktemp("own") / "ip.npz"
     save_demos(path, *record_demos(expert_act, EnvConfig(), EPISODES, SEED))

@@ -14,10 +14,10 @@ import random
 import pytest
 
 from services.replay.store import check_run_id
-from vgaifoso_core import cli as core_cli
-from vgaifoso_core.experts import expert_path
+from vgaifoso_cli import commands as core_cli
+from vgaifoso_demonstrators.experts import expert_path
 from vgaifoso_core.paths import safe_name
-from vgaifoso_core.sweep_spec import SpecError, load_spec, run_name
+from vgaifoso_experiments.sweep_spec import SpecError, load_spec, run_name
 
 ESCAPES = ["..", ".", "../etc", "../../etc/passwd", "/etc/passwd", "/", "a/b", "a\\b", "a/../b", "a..b", "..a",
            ".hidden", "", " a", "a b", "a\n", "a\x00b", "-rf", "~root", "C:\\x", "x" * 129, "caf\u00e9", "a\u2215b"]

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from test_divergence import ppo_batch
-from vgaifoso_core.cli import budget_extension_warning
+from vgaifoso_cli.commands import budget_extension_warning
 from vgaifoso_core.config import PPOConfig, TrainConfig
 from vgaifoso_core.ppo import PPOLearner, annealed_learning_rate
 

@@ -13,13 +13,13 @@ import numpy as np
 import pytest
 
 from conftest import tiny_config
-from vgaifoso_core.cli import main as core_main
+from vgaifoso_cli.commands import main as core_main
 from vgaifoso_core.demos import StatesPurpose, load_demo_video, load_expert_states
-from vgaifoso_core.paper_numbers import env_family, paper_number
+from vgaifoso_reporting.paper_numbers import env_family, paper_number
 from vgaifoso_core.phase_times import PHASES_FILE, phase_totals
-from vgaifoso_core.report import (CURVES_FILE, DEMO_COUNT_FILE, OBSERVER_FILE, RESULTS_FILE, VARIANT_CURVES_FILE, RunRecord,
+from vgaifoso_reporting.report import (CURVES_FILE, DEMO_COUNT_FILE, OBSERVER_FILE, RESULTS_FILE, VARIANT_CURVES_FILE, RunRecord,
                                   Series, find_runs, group_runs, make_report, results_markdown, table_row)
-from vgaifoso_core.run_archive import (ARCHIVE_DIR, ARCHIVED_KEYS, MAX_SLUG, ArchiveError, compact_row, dedupe_runs,
+from vgaifoso_experiments.run_archive import (ARCHIVE_DIR, ARCHIVED_KEYS, MAX_SLUG, ArchiveError, compact_row, dedupe_runs,
                                        variant_slug)
 from vgaifoso_core.trainer import ImitationTrainer
 
@@ -296,7 +296,7 @@ def test_paper_numbers_appear_only_beside_the_papers_demo_count(runs):
 def test_palette_gives_each_variant_its_own_color_and_algorithms_theirs():
     """Variant colors by label order, no two alike while the palette lasts (a hash of the label, as
     before, can give two variants one color); an algorithm keeps its color beside its variants."""
-    from vgaifoso_core.report import _COLORS, _VARIANT_COLORS, palette
+    from vgaifoso_reporting.report import _COLORS, _VARIANT_COLORS, palette
 
     plain = [Series("E", algo, 10, "", ()) for algo in ("gaifo", "vgaifo-so")]
     variants = [Series("E", "vgaifo-so", 10, f"observer.option={i}", ()) for i in range(len(_VARIANT_COLORS))]
@@ -347,7 +347,7 @@ def test_runs_that_differ_only_in_their_step_budget_share_a_row_unless_a_seed_re
 def test_curve_panels_keep_the_papers_figure_to_defaults_and_put_each_algos_variants_beside_its_default():
     """Sixteen series in one panel hide the comparison (the IDP report had them): Fig. 4 draws the
     defaults, and each algorithm with variants gets a panel of its own, with the controls to compare."""
-    from vgaifoso_core.report import curve_panels
+    from vgaifoso_reporting.report import curve_panels
 
     def s(algo, variant="", env="E", k=10):
         return Series(env, algo, k, variant, ())
@@ -389,14 +389,14 @@ REPO = Path(__file__).resolve().parent.parent
 
 def test_the_overview_redraws_the_committed_table_from_the_archives(tmp_path):
     """docs/results/README.md is what the committed archives say, and nothing else."""
-    from vgaifoso_core.overview import OVERVIEW_FILE, make_overview
+    from vgaifoso_reporting.overview import OVERVIEW_FILE, make_overview
 
     out = make_overview(REPO / "docs" / "results", tmp_path)
     assert out.read_text() == (REPO / "docs" / "results" / OVERVIEW_FILE).read_text()
 
 
 def test_an_overview_cell_is_the_default_at_ten_demos_with_the_largest_budget():
-    from vgaifoso_core.overview import cell_text, pick_cells
+    from vgaifoso_reporting.overview import cell_text, pick_cells
 
     base = tiny_config("gaifo", env=replace(tiny_config("gaifo").env, id="Swimmer-v5"))
 
@@ -424,7 +424,7 @@ def test_json_written_holds_no_nan_and_reads_back_as_nan(tmp_path):
     """What the trainer and the archive write (strict_json.dumps) parses under a strict reader, with
     non-finite numbers as null, and the report's reader turns those nulls back into nan."""
     from vgaifoso_core import strict_json
-    from vgaifoso_core.report import read_jsonl
+    from vgaifoso_reporting.report import read_jsonl
 
     row = {"iteration": 2, "loss": math.nan, "kl": np.float32("inf"), "returns": [1.5, -math.inf], "ok": 0.25}
     assert json.dumps({"loss": math.nan}) == "{\"loss\": NaN}"  # the default writer: what strict readers refuse

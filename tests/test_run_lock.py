@@ -7,7 +7,7 @@ import os
 
 import pytest
 
-from vgaifoso_core.run_lock import RunBusyError, busy_pid, hold_run_lock
+from vgaifoso_experiments.run_lock import RunBusyError, busy_pid, hold_run_lock
 
 from conftest import LockHolder
 
@@ -31,7 +31,7 @@ def test_a_held_folder_refuses_a_second_holder_and_is_free_after(tmp_path):
 
 def test_a_sigkilled_holder_leaves_the_folder_free_at_once(tmp_path):
     run = tmp_path / "run"
-    holder = LockHolder("vgaifoso_core.run_lock:hold_run_lock", run)
+    holder = LockHolder("vgaifoso_experiments.run_lock:hold_run_lock", run)
     try:
         assert busy_pid(run) == holder.pid
         with pytest.raises(RunBusyError, match=f"pid {holder.pid}"):

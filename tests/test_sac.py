@@ -12,9 +12,9 @@ import torch
 
 from vgaifoso_core.config import ConfigError, EnvConfig, SACConfig, TrainConfig, from_dict, load_toml
 from vgaifoso_core.evaluation import random_return
-from vgaifoso_core.experts import load_expert, save_expert, train_expert
+from vgaifoso_demonstrators.experts import load_expert, save_expert, train_expert
 from vgaifoso_core.ppo import Policy
-from vgaifoso_core.sac import (
+from vgaifoso_demonstrators.sac import (
     EnsembleQ,
     ReplayBuffer,
     SACActor,

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from vgaifoso_core.stats import (Curve, aggregate_curves, first_reaching, iqm, ranks, regularized_beta, spearman, t_cdf,
+from vgaifoso_experiments.stats import (Curve, aggregate_curves, first_reaching, iqm, ranks, regularized_beta, spearman, t_cdf,
                                  t_interval, t_quantile)
 
 

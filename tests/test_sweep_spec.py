@@ -16,7 +16,7 @@ from vgaifoso_core import config as config_mod
 from vgaifoso_core.algorithms import ALGORITHMS
 from vgaifoso_core.demos import StatesPurpose, load_demo_video, load_expert_states
 from vgaifoso_core.paths import REPO_ROOT
-from vgaifoso_core.sweep_spec import (RunStatus, SpecError, load_spec, move_aside_partial, parse_spec, plan_runs,
+from vgaifoso_experiments.sweep_spec import (RunStatus, SpecError, load_spec, move_aside_partial, parse_spec, plan_runs,
                                       run_config, run_status)
 from vgaifoso_core.trainer import ImitationTrainer
 

@@ -14,7 +14,7 @@ from conftest import tiny_config
 from vgaifoso_core.checkpoint import load_checkpoint
 from vgaifoso_core.algorithms import ALGORITHMS
 from vgaifoso_core.demos import ExpertStates, StatesPurpose, load_demo_video, load_expert_states
-from vgaifoso_core.sweep_spec import RunStatus, run_status
+from vgaifoso_experiments.sweep_spec import RunStatus, run_status
 from vgaifoso_core.faults import EngineFault, RunStopped
 from vgaifoso_core.metric_schema import undeclared
 from vgaifoso_core.trainer import METRICS_FILE, ImitationTrainer, load_run_policy

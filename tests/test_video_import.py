@@ -18,7 +18,7 @@ IP = "InvertedPendulum-v5"
 
 
 def vgaifoso(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "vgaifoso_core.cli", *args], capture_output=True, text=True,
+    return subprocess.run([sys.executable, "-m", "vgaifoso_cli.commands", *args], capture_output=True, text=True,
                           cwd=REPO, timeout=600)
 
 
@@ -28,7 +28,7 @@ def filmed(tmp_path_factory) -> tuple[Path, Path, np.ndarray, np.ndarray]:
     as the run's own 64x64 frames, to compare the imports with."""
     import imageio.v2 as imageio
 
-    from vgaifoso_core.experts import load_expert, record_demos
+    from vgaifoso_demonstrators.experts import load_expert, record_demos
 
     act = load_expert(IP).act
     big, _ = record_demos(act, EnvConfig(frame_height=128, frame_width=128), 1, 31)
@@ -76,7 +76,7 @@ def test_one_episode_per_file_and_per_episode_returns(filmed, tmp_path):
     assert video.episode_lengths == (300, 60) and video.returns == (1000.0, 990.5)
     assert video.frame_height == video.frame_width == 48
     # a GIF of these few colours decodes exactly, so its frames are the 128x128 frames shrunk
-    from vgaifoso_core.video_import import resize_frames
+    from vgaifoso_demonstrators.video_import import resize_frames
 
     assert np.array_equal(video.frames[300:], resize_frames(big[:60], 48, 48))
 

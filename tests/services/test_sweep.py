@@ -18,8 +18,8 @@ from conftest import tiny_config
 from services.cli import main as cli_main
 from services.sweep import Job, SweepLock, prepare, ray_capacity, run_sweep
 from vgaifoso_core import config as config_mod
-from vgaifoso_core.run_lock import hold_run_lock
-from vgaifoso_core.sweep_spec import SWEEP_CONFIG_FILE, RunStatus, load_spec, plan_runs
+from vgaifoso_experiments.run_lock import hold_run_lock
+from vgaifoso_experiments.sweep_spec import SWEEP_CONFIG_FILE, RunStatus, load_spec, plan_runs
 
 IP = "InvertedPendulum-v5"
 

@@ -14,8 +14,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .config import EnvConfig
-from .demos import NO_SEED, DemoError, DemoVideo, camera_to_dict
+from vgaifoso_core.config import EnvConfig
+from vgaifoso_core.demos import NO_SEED, DemoError, DemoVideo, camera_to_dict
 
 VIDEO_SUFFIXES = (".mp4", ".gif", ".webm", ".mkv", ".mov", ".avi")
 
@@ -80,7 +80,7 @@ def import_videos(paths: Sequence[Path], env_cfg: EnvConfig, demo_returns: Seque
                   starts: Sequence[int] | None = None) -> DemoVideo:
     """The videos as one DemoVideo of `env_cfg`'s frame setup: one episode per file, or one file split at
     `starts`. `demo_returns`: the demonstrator's true return, one for all episodes or one per episode."""
-    from .envs import PairedEnv, make_env
+    from vgaifoso_core.envs import PairedEnv, make_env
 
     if starts and len(paths) != 1:
         raise DemoError("--episode-starts splits one VIDEO; with several, each file is one episode")
@@ -103,7 +103,7 @@ def import_videos(paths: Sequence[Path], env_cfg: EnvConfig, demo_returns: Seque
 
 def viewpoint_sheet(video: DemoVideo, env_cfg: EnvConfig, scale: int = 4) -> np.ndarray:
     """[H*scale, (2W+2)*scale, 3]: the video's first frame (left) beside the env's camera at its reset (right)."""
-    from .envs import PairedEnv
+    from vgaifoso_core.envs import PairedEnv
 
     with PairedEnv(env_cfg, seed=0, render=True, for_evaluation=True) as env:
         _, rendered = env.reset(seed=0)

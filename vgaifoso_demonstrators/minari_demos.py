@@ -27,8 +27,8 @@ from typing import Any
 
 import numpy as np
 
-from .config import EnvConfig
-from .demos import NO_SEED, VIDEO_KIND, DemoError, DemoVideo, ExpertStates, camera_to_dict, frames_sha256
+from vgaifoso_core.config import EnvConfig
+from vgaifoso_core.demos import NO_SEED, VIDEO_KIND, DemoError, DemoVideo, ExpertStates, camera_to_dict, frames_sha256
 
 EXPORT_KEY = "vgaifoso"
 """Key of our own record in an exported dataset's metadata (what the frames are, and what is missing)."""
@@ -193,7 +193,7 @@ def rebuild_dataset(dataset: Any, env_cfg: EnvConfig, ref: str, tolerance: float
     An episode that drifts past `tolerance` is a DemoError naming it and how far, unless
     `drop_drifting` (then it is left out and listed in `Rebuilt.dropped`).
     """
-    from .envs import PairedEnv
+    from vgaifoso_core.envs import PairedEnv
 
     check_dataset_env(dataset, env_cfg, ref)
     indices = list(dataset.episode_indices[: episodes if episodes is not None else None])

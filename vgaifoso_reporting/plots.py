@@ -8,10 +8,10 @@ from pathlib import Path
 
 import numpy as np
 
-from .config import EnvConfig
-from .demos import DemoVideo
-from .envs import PairedEnv, play_episode
-from .strict_json import row_with_nan
+from vgaifoso_core.config import EnvConfig
+from vgaifoso_core.demos import DemoVideo
+from vgaifoso_core.envs import PairedEnv, play_episode
+from vgaifoso_core.strict_json import row_with_nan
 
 CURVE_FILE = "learning_curve.png"
 VIDEO_FILE = "expert_vs_imitator.gif"

@@ -16,21 +16,21 @@ from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
 
-from . import config as config_mod
-from . import inputs
-from .algorithms import ALGORITHMS, algorithm
-from .strict_json import dumps as json_line
-from .checkpoint import CheckpointError
-from .config import ConfigError, EnvConfig, TrainConfig
-from .demos import (DemoError, check_demos_target, frames_sha256, load_demo_video, load_expert_states,
+from vgaifoso_core import config as config_mod
+from vgaifoso_core import inputs
+from vgaifoso_core.algorithms import ALGORITHMS, algorithm
+from vgaifoso_core.strict_json import dumps as json_line
+from vgaifoso_core.checkpoint import CheckpointError
+from vgaifoso_core.config import ConfigError, EnvConfig, TrainConfig
+from vgaifoso_core.demos import (DemoError, check_demos_target, frames_sha256, load_demo_video, load_expert_states,
                     save_demos, states_path_for)
-from .divergence import TrainingDiverged
-from .faults import RunStopped
-from .inputs import UsageError, config_integer, integer, real
-from .minari_demos import DEFAULT_TOLERANCE  # Minari itself is imported only by the commands that use it
-from .paths import REPO_ROOT, cache_dir, cache_entry_lock, safe_name
-from .run_lock import hold_run_lock
-from .sweep_spec import RUN_FILE, run_engine
+from vgaifoso_core.divergence import TrainingDiverged
+from vgaifoso_core.faults import RunStopped
+from vgaifoso_core.inputs import UsageError, config_integer, integer, real
+from vgaifoso_demonstrators.minari_demos import DEFAULT_TOLERANCE  # Minari itself is imported only by the commands that use it
+from vgaifoso_core.paths import REPO_ROOT, cache_dir, cache_entry_lock, safe_name
+from vgaifoso_experiments.run_lock import hold_run_lock
+from vgaifoso_experiments.sweep_spec import RUN_FILE, run_engine
 
 EXPERT_CONFIGS = REPO_ROOT / "configs" / "experts"
 DEFAULT_DEMO_EPISODES = 20  # the paper's largest demo count, so 1/5/10/20 all come from one recording
@@ -60,8 +60,8 @@ def _with_overrides(cfg: TrainConfig, args: argparse.Namespace) -> TrainConfig:
 
 
 def cmd_expert_train(args: argparse.Namespace) -> int:
-    from .envs import make_env
-    from .experts import expert_path, train_expert
+    from vgaifoso_core.envs import make_env
+    from vgaifoso_demonstrators.experts import expert_path, train_expert
 
     preset = EXPERT_CONFIGS / f"{safe_name(args.env, 'env id')}.toml"
     base = config_mod.load_toml(preset) if preset.is_file() and not args.config else None
@@ -75,7 +75,7 @@ def cmd_expert_train(args: argparse.Namespace) -> int:
 
 
 def cmd_expert_eval(args: argparse.Namespace) -> int:
-    from .experts import evaluate_expert, load_expert
+    from vgaifoso_demonstrators.experts import evaluate_expert, load_expert
 
     expert = load_expert(args.env, Path(args.experts) if args.experts else None)
     result = evaluate_expert(expert, args.episodes, seed=args.seed)
@@ -90,7 +90,7 @@ def cmd_expert_eval(args: argparse.Namespace) -> int:
 
 
 def record_to_file(env_cfg: EnvConfig, episodes: int, out: Path, seed: int, overwrite: bool = False) -> Path:
-    from .experts import load_expert, record_demos
+    from vgaifoso_demonstrators.experts import load_expert, record_demos
 
     expert = load_expert(env_cfg.id)
     _log(f"recording {episodes} demos of the {env_cfg.id} expert at {env_cfg.frame_height}x{env_cfg.frame_width} -> {out}")
@@ -118,7 +118,7 @@ def _demos_env(args: argparse.Namespace) -> EnvConfig:
     """The env and frame setup demos are made for (--config's [env], --env, --frame-size), checked as a
     config's (the frame size through TrainConfig), and the env made once: an unknown id fails here,
     before any expert, dataset or video is read."""
-    from .envs import make_env
+    from vgaifoso_core.envs import make_env
 
     cfg = _with_overrides(_load_config(args.config), args)
     if args.frame_size is not None:
@@ -129,7 +129,7 @@ def _demos_env(args: argparse.Namespace) -> EnvConfig:
 
 
 def cmd_demos_from_minari(args: argparse.Namespace) -> int:
-    from .minari_demos import exported_record, open_dataset, rebuild_dataset, video_from_export
+    from vgaifoso_demonstrators.minari_demos import exported_record, open_dataset, rebuild_dataset, video_from_export
 
     out = _demos_out(args, with_states=True)
     env_cfg = _demos_env(args)
@@ -159,7 +159,7 @@ def cmd_demos_from_minari(args: argparse.Namespace) -> int:
 
 
 def cmd_demos_to_minari(args: argparse.Namespace) -> int:
-    from .minari_demos import export_minari, open_dataset
+    from vgaifoso_demonstrators.minari_demos import export_minari, open_dataset
 
     out = Path(args.out)
     if out.exists():
@@ -182,7 +182,7 @@ def _numbers(text: str, flag: str, kind: type) -> list:
 def cmd_demos_import(args: argparse.Namespace) -> int:
     import imageio.v2 as imageio
 
-    from .video_import import VIEWPOINT_WARNING, check_video_paths, import_videos, viewpoint_sheet
+    from vgaifoso_demonstrators.video_import import VIEWPOINT_WARNING, check_video_paths, import_videos, viewpoint_sheet
 
     out = _demos_out(args, with_states=False)
     env_cfg = _demos_env(args)
@@ -250,7 +250,7 @@ def budget_extension_warning(old: TrainConfig, new: TrainConfig, iteration: int)
     """What a larger budget does to PPO's annealed learning rate at the resume point. On
     InvertedDoublePendulum both runs trained on this way fell from 0.4-0.8 to 0.01 within 25
     iterations of the jump (docs/results/inverted_double_pendulum/notes.md)."""
-    from .ppo import annealed_learning_rate
+    from vgaifoso_core.ppo import annealed_learning_rate
 
     base = old.ppo.learning_rate
     before = annealed_learning_rate(base, iteration / old.num_iterations)
@@ -263,8 +263,8 @@ def budget_extension_warning(old: TrainConfig, new: TrainConfig, iteration: int)
 
 def cmd_train(args: argparse.Namespace, engine_factory=None, listeners=None, engine_kind: str = "serial") -> int:
     """Train (or resume) one run. The services CLI passes the Ray engine and the metrics exporter.
-    The run folder is locked from before its first read to the end (vgaifoso_core/run_lock.py)."""
-    from .envs import make_env
+    The run folder is locked from before its first read to the end (vgaifoso_experiments/run_lock.py)."""
+    from vgaifoso_core.envs import make_env
 
     new_cfg = None
     if getattr(args, "resume", None):
@@ -284,9 +284,9 @@ def cmd_train(args: argparse.Namespace, engine_factory=None, listeners=None, eng
 def _train(args: argparse.Namespace, out: Path, new_cfg: TrainConfig | None, engine_factory, listeners,
            engine_kind: str) -> int:
     """cmd_train's body, under the folder's lock: a new run of new_cfg, or (None) a resume of `out`."""
-    from .checkpoint import load_checkpoint
-    from .reporting import plot_learning_curve, side_by_side_video
-    from .trainer import CHECKPOINT_FILE, ImitationTrainer
+    from vgaifoso_core.checkpoint import load_checkpoint
+    from vgaifoso_reporting.plots import plot_learning_curve, side_by_side_video
+    from vgaifoso_core.trainer import CHECKPOINT_FILE, ImitationTrainer
 
     resume = new_cfg is None
     if resume:
@@ -348,9 +348,9 @@ def _train(args: argparse.Namespace, out: Path, new_cfg: TrainConfig | None, eng
 
 
 def cmd_eval(args: argparse.Namespace) -> int:
-    from .evaluation import FINAL_EVAL_KEY, held_out_evaluation, held_out_summary, run_episodes
-    from .returns import normalized_return
-    from .trainer import SUMMARY_FILE, load_run_policy, write_summary
+    from vgaifoso_core.evaluation import FINAL_EVAL_KEY, held_out_evaluation, held_out_summary, run_episodes
+    from vgaifoso_core.returns import normalized_return
+    from vgaifoso_core.trainer import SUMMARY_FILE, load_run_policy, write_summary
 
     if args.sampled and args.noise_scale not in (0.0, 1.0):
         raise ValueError(f"--noise-scale {args.noise_scale} with --sampled (scale 1): give one of them")
@@ -387,10 +387,10 @@ def cmd_eval(args: argparse.Namespace) -> int:
 
 def cmd_report(args: argparse.Namespace) -> int:
     """Figures and results.md from run folders (or folders holding run folders, e.g. a sweep's root)."""
-    from .report import make_report
+    from vgaifoso_reporting.report import make_report
 
     if args.overview:
-        from .overview import make_overview
+        from vgaifoso_reporting.overview import make_overview
 
         if len(args.run_dirs) != 1:
             raise ValueError("--overview draws from one results folder (the one holding the report folders)")

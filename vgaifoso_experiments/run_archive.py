@@ -22,8 +22,9 @@ import shutil
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
-from . import metric_schema, strict_json
-from .phase_times import PHASES_FILE, phase_totals
+from vgaifoso_core import metric_schema
+from vgaifoso_core import strict_json
+from vgaifoso_core.phase_times import PHASES_FILE, phase_totals
 from .sweep_spec import CONFIG_FILE, METRICS_FILE, SUMMARY_FILE
 
 ARCHIVE_DIR = "runs"

@@ -18,17 +18,17 @@ import gymnasium
 import numpy as np
 import torch
 
-from . import config as config_mod
-from .checkpoint import load_checkpoint, save_checkpoint
-from .config import EnvConfig, TrainConfig
-from .demos import DemoVideo, ExpertStates, camera_to_dict
-from .envs import PairedEnv, play_episode
-from .evaluation import EvalResult, random_return, run_episodes
-from .paths import experts_dir, safe_name
-from .ppo import Policy, PPOLearner
-from .rollout import RolloutCollector
+from vgaifoso_core import config as config_mod
+from vgaifoso_core.checkpoint import load_checkpoint, save_checkpoint
+from vgaifoso_core.config import EnvConfig, TrainConfig
+from vgaifoso_core.demos import DemoVideo, ExpertStates, camera_to_dict
+from vgaifoso_core.envs import PairedEnv, play_episode
+from vgaifoso_core.evaluation import EvalResult, random_return, run_episodes
+from vgaifoso_core.paths import experts_dir, safe_name
+from vgaifoso_core.ppo import Policy, PPOLearner
+from vgaifoso_core.rollout import RolloutCollector
 from .sac import ReplayBuffer, SACActor, SACLearner
-from .seeding import seed_everything
+from vgaifoso_core.seeding import seed_everything
 
 POLICY_FILE = "policy.pt"
 META_FILE = "expert.json"

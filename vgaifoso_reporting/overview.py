@@ -15,9 +15,9 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from .paper_numbers import PAPER_ENV_STEPS, PAPER_NUM_DEMOS, paper_number
-from .algorithms import ALGORITHMS, CONTROLS
+from vgaifoso_core.algorithms import ALGORITHMS, CONTROLS
 from .report import RESULTS_FILE, TableRow, find_runs, fmt_interval, group_runs, table_row
-from .run_archive import ARCHIVE_DIR, dedupe_runs
+from vgaifoso_experiments.run_archive import ARCHIVE_DIR, dedupe_runs
 
 OVERVIEW_FILE = "README.md"
 TASKS = ("Swimmer-v5", "HalfCheetah-v5", "Hopper-v5", "Walker2d-v5", "InvertedDoublePendulum-v5", "InvertedPendulum-v5")

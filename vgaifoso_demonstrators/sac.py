@@ -24,7 +24,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from .config import SACConfig
+from vgaifoso_core.config import SACConfig
 
 LOG_2 = math.log(2.0)
 LOG_SQRT_2PI = 0.5 * math.log(2.0 * math.pi)

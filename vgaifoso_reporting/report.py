@@ -29,15 +29,15 @@ from pathlib import Path
 
 import numpy as np
 
-from . import config as config_mod
-from .algorithms import ALGORITHMS, CONTROLS
-from .config import ConfigError, TrainConfig
-from .evaluation import FINAL_EVAL_KEY
+from vgaifoso_core import config as config_mod
+from vgaifoso_core.algorithms import ALGORITHMS, CONTROLS
+from vgaifoso_core.config import ConfigError, TrainConfig
+from vgaifoso_core.evaluation import FINAL_EVAL_KEY
 from .paper_numbers import PAPER_ENV_STEPS, PAPER_NUM_DEMOS, paper_number
-from .run_archive import ARCHIVE_DIR, check_nothing_dropped, dedupe_runs, write_archive
-from .stats import Curve, Interval, aggregate_curves, first_reaching, iqm, t_interval
-from .strict_json import row_with_nan
-from .sweep_spec import CONFIG_FILE, METRICS_FILE, SUMMARY_FILE, flatten
+from vgaifoso_experiments.run_archive import ARCHIVE_DIR, check_nothing_dropped, dedupe_runs, write_archive
+from vgaifoso_experiments.stats import Curve, Interval, aggregate_curves, first_reaching, iqm, t_interval
+from vgaifoso_core.strict_json import row_with_nan
+from vgaifoso_experiments.sweep_spec import CONFIG_FILE, METRICS_FILE, SUMMARY_FILE, flatten
 
 CURVES_FILE = "learning_curves.png"
 VARIANT_CURVES_FILE = "learning_curves_variants.png"
@@ -445,7 +445,7 @@ def results_markdown(rows: Sequence[TableRow], notes: Sequence[str], figures: di
         "runs that ended at their first periodic evaluation at or above their stop setting, so that row did not run its "
         f"budget. *Last {LAST_EVALS}*: each run's mean over its last "
         f"{LAST_EVALS} evaluations, averaged over the runs that did not stop early at a target. *Paper*: the authors' poster (docs/background.md, "
-        f"`vgaifoso_core/paper_numbers.py`; `-v2` envs, {PAPER_ENV_STEPS / 1e6:g}M env steps, {PAPER_NUM_DEMOS} demos, read off plots), so only "
+        f"`vgaifoso_reporting/paper_numbers.py`; `-v2` envs, {PAPER_ENV_STEPS / 1e6:g}M env steps, {PAPER_NUM_DEMOS} demos, read off plots), so only "
         f"rows with {PAPER_NUM_DEMOS} demos have one. *Steps to {target:g}*: mean env steps to the first evaluation at "
         f"or above {target:g}, over the runs that reached it (reached/runs).",
         "",

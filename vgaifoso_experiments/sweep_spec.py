@@ -51,13 +51,13 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
-from . import config as config_mod
-from .algorithms import ALGORITHMS
-from .config import RANGES, ConfigError, Range, TrainConfig, read_toml
-from .paths import safe_name
+from vgaifoso_core import config as config_mod
+from vgaifoso_core.algorithms import ALGORITHMS
+from vgaifoso_core.config import RANGES, ConfigError, Range, TrainConfig, read_toml
+from vgaifoso_core.paths import safe_name
 from .run_lock import busy_pid
 
-SHIPPED_DEMO_EPISODES = 20  # what the default (shipped-expert) demo recording holds: vgaifoso_core.cli.DEFAULT_DEMO_EPISODES
+SHIPPED_DEMO_EPISODES = 20  # what the default (shipped-expert) demo recording holds: vgaifoso_cli.commands.DEFAULT_DEMO_EPISODES
 SUMMARY_FILE = "summary.json"  # the trainer's names (vgaifoso_core.trainer); repeated to keep this module light
 CHECKPOINT_FILE = "checkpoint.pt"
 METRICS_FILE = "metrics.jsonl"
