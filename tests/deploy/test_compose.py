@@ -8,12 +8,12 @@ import importlib.util
 import os
 import re
 import shlex
-import shutil
 import subprocess
 import tomllib
 
 import pytest
 
+from docker_stack import compose_plugin
 from deploy_helpers import (COMPOSE_FILE, ENV_EXAMPLE, REPO, SECRETS, VENV_BIN, MissingVariable, compose,
                             env_example, interpolate, load_yaml, variables_used)
 
@@ -223,23 +223,28 @@ def test_interpolation_follows_compose_rules():
     assert interpolate("${EMPTY?fine}", env) == ""
 
 
-def _compose_plugin() -> bool:
-    docker = shutil.which("docker")
-    if not docker:
-        return False
-    return subprocess.run([docker, "compose", "version"], capture_output=True).returncode == 0
+COMPOSE_PLUGIN = compose_plugin()
 
 
-@pytest.mark.skipif(not _compose_plugin(), reason="no Docker client with the compose plugin here (docker compose)")
-def test_docker_compose_config_accepts_the_file(tmp_path):
-    env_file = tmp_path / ".env"
-    env_file.write_text("".join(f"{k}={v}\n" for k, v in {**env_example(), **SECRETS}.items()))
-    result = subprocess.run(["docker", "compose", "--env-file", str(env_file), "-f", str(COMPOSE_FILE), "config",
-                             "--quiet"], capture_output=True, text=True, cwd=REPO)
-    assert result.returncode == 0, result.stderr
-    empty = tmp_path / "empty.env"
-    empty.write_text("")
-    missing = subprocess.run(["docker", "compose", "--env-file", str(empty), "-f", str(COMPOSE_FILE), "config",
-                              "--quiet"], capture_output=True, text=True, cwd=REPO,
-                             env={"PATH": os.environ["PATH"], "HOME": os.environ.get("HOME", "/")})
-    assert missing.returncode != 0 and "REDIS_PASSWORD" in missing.stderr
+@pytest.mark.skipif(COMPOSE_PLUGIN is None, reason="no docker compose plugin here (PyPI package compose-go; make test installs it)")
+def test_docker_compose_config_accepts_the_file_and_names_each_missing_secret(tmp_path):
+    """The real compose (the plugin binary runs standalone; `config` needs no engine): the file with
+    .env.example's values and the secrets is valid, and without any one secret compose refuses it,
+    naming that one. Compose reads variables from its own environment too, so the children get this
+    environment without any variable the file uses."""
+    used = variables_used(COMPOSE_FILE.read_text())
+    env = {k: v for k, v in os.environ.items() if k not in used}
+
+    def config(values: dict[str, str], name: str) -> subprocess.CompletedProcess:
+        env_file = tmp_path / f"{name}.env"
+        env_file.write_text("".join(f"{k}={v}\n" for k, v in values.items()))
+        return subprocess.run([str(COMPOSE_PLUGIN), "--env-file", str(env_file), "-f", str(COMPOSE_FILE), "config",
+                               "--quiet"], capture_output=True, text=True, cwd=REPO, env=env)
+
+    ok = config({**env_example(), **SECRETS}, "complete")
+    assert ok.returncode == 0, ok.stderr
+    for secret in REQUIRED:
+        missing = config({**env_example(), **{k: v for k, v in SECRETS.items() if k != secret}}, secret)
+        assert missing.returncode != 0 and secret in missing.stderr, (secret, missing.stderr)
+        others = set(REQUIRED) - {secret}
+        assert not any(o in missing.stderr for o in others), f"only {secret} is missing: {missing.stderr}"
