@@ -113,8 +113,9 @@ def _panel_json(p: Panel, panel_id: int, x: int, y: int) -> dict:
 
 
 def _variable(name: str, label: str, query: str) -> dict:
+    # No `definition` (the UI's copy of the query string): Grafana's dashboard schema has no such field.
     return {"name": name, "label": label, "type": "query", "datasource": DATASOURCE,
-            "query": {"query": query, "refId": f"{name}-variable", "qryType": 1}, "definition": query,
+            "query": {"query": query, "refId": f"{name}-variable", "qryType": 1},
             "refresh": 2, "includeAll": True, "multi": True, "allValue": ".*", "sort": 1,
             "current": {"selected": True, "text": ["All"], "value": ["$__all"]}, "options": [], "hide": 0}
 

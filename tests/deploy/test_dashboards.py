@@ -30,6 +30,34 @@ def builder():
     return sys.modules["build_dashboards"]
 
 
+def schema_lost(board: dict) -> list[str]:
+    """What Grafana's dashboard schema does not hold of `board`: the paths of keys it drops, and of
+    values it reads back otherwise, when the board goes through the schema's model. The model is
+    Grafana's own, generated from its schema for Grafana 11.3 (the compose stack's), in PyPI's
+    grafana-foundation-sdk: the dashboard, each panel plugin's options and field config, and the
+    Prometheus query, each decoded by the model of its type."""
+    from grafana_foundation_sdk.cog import plugins
+    from grafana_foundation_sdk.cog.encoder import JSONEncoder
+    from grafana_foundation_sdk.models.dashboard import Dashboard
+
+    plugins.register_default_plugins()
+    again = json.loads(json.dumps(Dashboard.from_json(board), cls=JSONEncoder))
+
+    def lost(ours, theirs, path: str) -> list[str]:
+        if isinstance(ours, dict):
+            if not isinstance(theirs, dict):
+                return [path]
+            return [p for k, v in ours.items()
+                    for p in ([f"{path}.{k}"] if k not in theirs else lost(v, theirs[k], f"{path}.{k}"))]
+        if isinstance(ours, list):
+            if not isinstance(theirs, list) or len(ours) != len(theirs):
+                return [path]
+            return [p for i, (a, b) in enumerate(zip(ours, theirs)) for p in lost(a, b, f"{path}[{i}]")]
+        return [] if ours == theirs and type(ours) is type(theirs) else [f"{path}: {ours!r} read as {theirs!r}"]
+
+    return lost(board, again, "")
+
+
 def datasource_uid() -> str:
     (source,) = load_yaml(PROVISIONING / "datasources" / "prometheus.yml")["datasources"]
     return source["uid"]
@@ -53,6 +81,32 @@ def test_builder_check_flags_a_stale_file(tmp_path, monkeypatch):
 
 
 @pytest.mark.parametrize("name", sorted(UIDS))
+def test_dashboard_json_is_what_grafanas_schema_holds(name):
+    from grafana_foundation_sdk.cog import runtime
+    from grafana_foundation_sdk.models import prometheus
+
+    from grafana_foundation_sdk.models.dashboard import Dashboard, RowPanel
+
+    board = dashboards()[name]
+    assert schema_lost(board) == []
+    shown = []
+    for panel in Dashboard.from_json(board).panels:
+        shown += (panel.panels or []) if isinstance(panel, RowPanel) else [panel]
+    assert len(shown) == len(panels(board))
+    for panel in shown:
+        assert runtime.panelcfg_config(panel.type_val) is not None, f"{panel.title}: no Grafana panel type {panel.type_val}"
+        assert panel.targets and all(isinstance(t, prometheus.Dataquery) for t in panel.targets), panel.title
+
+
+def test_the_schema_check_flags_what_grafana_would_not_read():
+    board = json.loads(json.dumps(dashboards()["training.json"]))
+    board["panels"][0]["gridpos"] = board["panels"][0].pop("gridPos")  # a key of the wrong case
+    board["panels"][1]["targets"][0]["expression"] = "up"  # a Prometheus query has `expr`
+    board["refreshInterval"] = "10s"  # the dashboard's is `refresh`
+    assert schema_lost(board) == [".panels[0].gridpos", ".panels[1].targets[0].expression", ".refreshInterval"]
+
+
+@pytest.mark.parametrize("name", sorted(UIDS))
 def test_dashboard_has_the_required_fields(name):
     board = dashboards()[name]
     uid = datasource_uid()
@@ -62,8 +116,8 @@ def test_dashboard_has_the_required_fields(name):
     assert set(variables) == {"run", "algo", "env"}
     for v in variables.values():
         assert v["type"] == "query" and v["datasource"] == {"type": "prometheus", "uid": uid}
-        assert re.fullmatch(rf"label_values\({m.ITERATIONS_TOTAL}(\{{.*\}})?, {v['name']}\)", v["definition"])
-        assert v["query"]["query"] == v["definition"] and v["includeAll"] and v["allValue"] == ".*"
+        assert re.fullmatch(rf"label_values\({m.ITERATIONS_TOTAL}(\{{.*\}})?, {v['name']}\)", v["query"]["query"])
+        assert v["includeAll"] and v["allValue"] == ".*"
     shown = panels(board)
     assert len(shown) >= 10
     ids = [p["id"] for p in board["panels"]]

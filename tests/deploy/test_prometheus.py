@@ -138,7 +138,7 @@ def test_dashboard_variables_list_the_run(scraped_run):
     expected = {"run": run_id, "algo": ALGO, "env": ENV}
     for board in dashboards().values():
         for variable in board["templating"]["list"]:
-            match = re.fullmatch(r"label_values\((.+), (\w+)\)", variable["definition"])
+            match = re.fullmatch(r"label_values\((.+), (\w+)\)", variable["query"]["query"])
             selector, label = match.group(1), match.group(2)
             selector = substitute(selector, {"algo": ".*", "env": ".*"})
             answer = prom.api(f"/api/v1/label/{label}/values", **{"match[]": selector, "start": f"{at - 600:.3f}",
