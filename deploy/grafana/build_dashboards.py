@@ -295,9 +295,11 @@ SYSTEM_ROWS = [
         Panel("Object store memory", "Object store bytes by location: shared memory, spilled to disk, worker heap. "
                                      "Policy weights are broadcast through it once per iteration.",
               [Target("sum by (Location) (ray_object_store_memory)", "{{Location}}")], unit="bytes", width=8),
-        Panel("Workers killed by Ray's memory monitor", "Tasks and actors the out-of-memory killer ended.",
-              [Target("sum by (Name) (increase(ray_memory_manager_worker_eviction_total[$__rate_interval]))",
-                      "{{Name}}")], width=8),
+        Panel("Workers killed by Ray's memory monitor", "Tasks and actors the out-of-memory killer ended. Ray "
+                                                        "exports the counter only once the killer has acted: "
+                                                        "until then this shows 0, not No data.",
+              [Target("sum by (Name) (increase(ray_memory_manager_worker_eviction_total[$__rate_interval]))"
+                      " or on() vector(0)", "{{Name}}")], width=8),
         Panel("Node memory used", "Physical memory used per Ray node.",
               [Target("ray_node_mem_used / ray_node_mem_total", "{{instance}}")], unit="percentunit", min=0, max=1,
               width=12),
