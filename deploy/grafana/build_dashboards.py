@@ -167,6 +167,8 @@ def dashboard(uid: str, title: str, description: str, rows: list[Row], link_to: 
 PHASE_SUM = f"{m.ITERATION_PHASE_SECONDS}_sum"
 PHASE_COUNT = f"{m.ITERATION_PHASE_SECONDS}_count"
 PHASE_BUCKET = f"{m.ITERATION_PHASE_SECONDS}_bucket"
+PHASE_RAN = f"sum by (phase) ({rate(PHASE_COUNT)}) > 0"
+"""The phases that ran in the window, with how often."""
 
 TRAINING_ROWS = [
     Row("Imitation", [
@@ -247,12 +249,16 @@ TRAINING_ROWS = [
               "beside the learners' phases, so the stack can pass 100%.",
               [Target(f"sum by (phase) ({rate(PHASE_SUM, sel(phase='!render'))})", "{{phase}}")],
               unit="percentunit", stack=True, width=8),
-        Panel("Iteration time by phase (mean)", "Mean seconds one iteration spent in each phase (_sum / _count).",
-              [Target(f"sum by (phase) ({rate(PHASE_SUM)}) / sum by (phase) ({rate(PHASE_COUNT)})", "{{phase}}")],
+        # Both only where the phase ran in the window (its _count rose): a phase that did not (checkpoint,
+        # every checkpoint_every iterations) would be 0/0, NaN, instead of no point.
+        Panel("Iteration time by phase (mean)", "Mean seconds one iteration spent in each phase (_sum / _count), "
+                                                 "for the phases that ran in the window.",
+              [Target(f"sum by (phase) ({rate(PHASE_SUM)}) / ({PHASE_RAN})", "{{phase}}")],
               unit="s", width=8),
         Panel("Iteration time by phase (p90)", "90th percentile of one iteration's time per phase, from the "
                                                 "histogram buckets: shows spikes that the mean hides.",
-              [Target(f"histogram_quantile(0.9, sum by (phase, le) ({rate(PHASE_BUCKET)}))", "{{phase}}")],
+              [Target(f"histogram_quantile(0.9, sum by (phase, le) ({rate(PHASE_BUCKET)}) and on (phase) ({PHASE_RAN}))",
+                      "{{phase}}")],
               unit="s", width=8),
     ]),
     Row("Faults", [
