@@ -227,10 +227,11 @@ def stop_process(proc: subprocess.Popen, timeout_s: float = 15.0) -> None:
 
 @dataclass(frozen=True)
 class Prometheus:
-    """A running Prometheus: its HTTP API, queried at a given evaluation time."""
+    """A running Prometheus: its HTTP API, queried at a given evaluation time. `proc`: the process,
+    where this test started it (None for one in a container)."""
 
     url: str
-    proc: subprocess.Popen
+    proc: subprocess.Popen | None = None
 
     def api(self, path: str, **params) -> dict:
         query = urllib.parse.urlencode(params, doseq=True)
