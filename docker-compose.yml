@@ -7,7 +7,8 @@
 # Grafana http://127.0.0.1:3000, Prometheus http://127.0.0.1:9090, Ray dashboard http://127.0.0.1:8265.
 # Every published port is bound to 127.0.0.1: nothing here has TLS, and the Ray job API runs any
 # command it is sent. Redis and the metrics exporters are not published at all. docs/deployment.md
-# has the rest (what each variable does, and going from here to a real cluster).
+# has the rest (what each variable does, and going from here to a real cluster). Where Docker Hub
+# cannot be reached: deploy/local-images.sh, then add `-f deploy/docker-compose.offline.yml` (README.md).
 name: vgaifoso
 
 # Every service: no Linux capabilities, and no gaining privileges later (setuid binaries, file
@@ -28,6 +29,10 @@ x-vgaifoso: &vgaifoso
     args:
       BASE_IMAGE: ${VGAIFOSO_BASE_IMAGE:-python:3.11-slim-bookworm}
       TORCH_INDEX_URL: ${VGAIFOSO_TORCH_INDEX_URL:-https://download.pytorch.org/whl/cpu}
+      PACKAGE_INDEX_URL: ${VGAIFOSO_PACKAGE_INDEX_URL:-https://pypi.org/simple}
+    # Behind a TLS-intercepting proxy: its CA bundle, trusted by pip and uv while building (the
+    # Dockerfile's extra_ca secret, in no layer of the image). The default file is empty: none.
+    secrets: [extra_ca]
   # Ray starts many processes under `ray start --block`; an init reaps them and forwards signals.
   init: true
 
@@ -248,6 +253,10 @@ services:
       retries: 5
       start_period: 20s
     restart: unless-stopped
+
+secrets:
+  extra_ca:
+    file: ${VGAIFOSO_EXTRA_CA_FILE:-./deploy/no-extra-ca.pem}
 
 volumes:
   redis-data:

@@ -21,7 +21,7 @@
 # - behind a TLS-intercepting proxy, the proxy's CA bundle (PEM) is the optional build secret
 #   `extra_ca`, trusted by pip and uv on top of the image's own CAs, and in no layer of the image:
 #     docker build --secret id=extra_ca,src=/path/to/proxy-ca.pem -f deploy/Dockerfile .
-#   (docker compose: VGAIFOSO_EXTRA_CA_FILE with deploy/docker-compose.offline.yml)
+#   (docker compose: VGAIFOSO_EXTRA_CA_FILE in .env)
 
 ARG BASE_IMAGE=python:3.11-slim-bookworm
 ARG PIP_IMAGE=python:3.11-slim-bookworm

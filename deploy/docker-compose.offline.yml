@@ -8,12 +8,11 @@
 #   docker compose -f docker-compose.yml -f deploy/docker-compose.offline.yml up --build
 #
 # Or once in .env: COMPOSE_FILE=docker-compose.yml:deploy/docker-compose.offline.yml
-# Settings (environment or .env), besides those of .env.example:
-#   VGAIFOSO_LOCAL_PREFIX      prefix of the local images       default vgaifoso-local (as the script)
-#   VGAIFOSO_PACKAGE_INDEX_URL PyPI or a mirror of it           default https://pypi.org/simple
-#   VGAIFOSO_TORCH_INDEX_URL   torch's index (docker-compose.yml) default https://download.pytorch.org/whl/cpu
-#   VGAIFOSO_EXTRA_CA_FILE     a PEM bundle to trust while building (a TLS-intercepting proxy's CA),
-#                              the Dockerfile's `extra_ca` build secret; default: none
+# Settings (environment or .env): VGAIFOSO_LOCAL_PREFIX, the prefix of the local images (default
+# vgaifoso-local, as the script's), and those of .env.example, of which these matter most here:
+#   VGAIFOSO_PACKAGE_INDEX_URL  PyPI or a mirror of it
+#   VGAIFOSO_TORCH_INDEX_URL    torch's index (a folder torch/ with the wheel, served over HTTP, is one)
+#   VGAIFOSO_EXTRA_CA_FILE      a PEM bundle to trust while building (a TLS-intercepting proxy's CA)
 # The build's steps run on the host's network (`network: host`): Docker's bridge may have no route
 # out (dockerd --iptables=false), and a package index served on the host's loopback is reachable so.
 
@@ -22,8 +21,6 @@ x-local-build: &local-build
   args:
     BASE_IMAGE: ${VGAIFOSO_LOCAL_PREFIX:-vgaifoso-local}/python:3.11-bookworm
     PIP_IMAGE: ${VGAIFOSO_LOCAL_PREFIX:-vgaifoso-local}/python:3.11-bookworm
-    PACKAGE_INDEX_URL: ${VGAIFOSO_PACKAGE_INDEX_URL:-https://pypi.org/simple}
-  secrets: [extra_ca]
 
 services:
   redis:
@@ -43,7 +40,3 @@ services:
     build: *local-build
   trainer:
     build: *local-build
-
-secrets:
-  extra_ca:
-    file: ${VGAIFOSO_EXTRA_CA_FILE:-./deploy/no-extra-ca.pem}
