@@ -147,7 +147,16 @@ def private_engine(data_root: Path, start_timeout_s: float = 60) -> Iterator[Eng
                 proc.kill()
                 proc.wait(timeout=30)
         log.close()
+        _unmount_under(run_dir)
         shutil.rmtree(run_dir, ignore_errors=True)
+
+
+def _unmount_under(folder: Path) -> None:
+    """What dockerd leaves mounted in its exec root after it stops (netns/default), deepest first."""
+    prefix = f"{folder}/"
+    points = [line.split()[4] for line in Path("/proc/self/mountinfo").read_text().splitlines()]
+    for point in sorted((p for p in points if p.startswith(prefix)), reverse=True):
+        subprocess.run(["umount", point], capture_output=True, timeout=30)
 
 
 class EngineDidNotStart(RuntimeError):
