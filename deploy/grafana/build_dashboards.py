@@ -113,8 +113,9 @@ def _panel_json(p: Panel, panel_id: int, x: int, y: int) -> dict:
 
 
 def _variable(name: str, label: str, query: str) -> dict:
+    # No `definition` (the UI's copy of the query string): Grafana's dashboard schema has no such field.
     return {"name": name, "label": label, "type": "query", "datasource": DATASOURCE,
-            "query": {"query": query, "refId": f"{name}-variable", "qryType": 1}, "definition": query,
+            "query": {"query": query, "refId": f"{name}-variable", "qryType": 1},
             "refresh": 2, "includeAll": True, "multi": True, "allValue": ".*", "sort": 1,
             "current": {"selected": True, "text": ["All"], "value": ["$__all"]}, "options": [], "hide": 0}
 
@@ -166,6 +167,8 @@ def dashboard(uid: str, title: str, description: str, rows: list[Row], link_to: 
 PHASE_SUM = f"{m.ITERATION_PHASE_SECONDS}_sum"
 PHASE_COUNT = f"{m.ITERATION_PHASE_SECONDS}_count"
 PHASE_BUCKET = f"{m.ITERATION_PHASE_SECONDS}_bucket"
+PHASE_RAN = f"sum by (phase) ({rate(PHASE_COUNT)}) > 0"
+"""The phases that ran in the window, with how often."""
 
 TRAINING_ROWS = [
     Row("Imitation", [
@@ -246,12 +249,16 @@ TRAINING_ROWS = [
               "beside the learners' phases, so the stack can pass 100%.",
               [Target(f"sum by (phase) ({rate(PHASE_SUM, sel(phase='!render'))})", "{{phase}}")],
               unit="percentunit", stack=True, width=8),
-        Panel("Iteration time by phase (mean)", "Mean seconds one iteration spent in each phase (_sum / _count).",
-              [Target(f"sum by (phase) ({rate(PHASE_SUM)}) / sum by (phase) ({rate(PHASE_COUNT)})", "{{phase}}")],
+        # Both only where the phase ran in the window (its _count rose): a phase that did not (checkpoint,
+        # every checkpoint_every iterations) would be 0/0, NaN, instead of no point.
+        Panel("Iteration time by phase (mean)", "Mean seconds one iteration spent in each phase (_sum / _count), "
+                                                 "for the phases that ran in the window.",
+              [Target(f"sum by (phase) ({rate(PHASE_SUM)}) / ({PHASE_RAN})", "{{phase}}")],
               unit="s", width=8),
         Panel("Iteration time by phase (p90)", "90th percentile of one iteration's time per phase, from the "
                                                 "histogram buckets: shows spikes that the mean hides.",
-              [Target(f"histogram_quantile(0.9, sum by (phase, le) ({rate(PHASE_BUCKET)}))", "{{phase}}")],
+              [Target(f"histogram_quantile(0.9, sum by (phase, le) ({rate(PHASE_BUCKET)}) and on (phase) ({PHASE_RAN}))",
+                      "{{phase}}")],
               unit="s", width=8),
     ]),
     Row("Faults", [
@@ -294,9 +301,11 @@ SYSTEM_ROWS = [
         Panel("Object store memory", "Object store bytes by location: shared memory, spilled to disk, worker heap. "
                                      "Policy weights are broadcast through it once per iteration.",
               [Target("sum by (Location) (ray_object_store_memory)", "{{Location}}")], unit="bytes", width=8),
-        Panel("Workers killed by Ray's memory monitor", "Tasks and actors the out-of-memory killer ended.",
-              [Target("sum by (Name) (increase(ray_memory_manager_worker_eviction_total[$__rate_interval]))",
-                      "{{Name}}")], width=8),
+        Panel("Workers killed by Ray's memory monitor", "Tasks and actors the out-of-memory killer ended. Ray "
+                                                        "exports the counter only once the killer has acted: "
+                                                        "until then this shows 0, not No data.",
+              [Target("sum by (Name) (increase(ray_memory_manager_worker_eviction_total[$__rate_interval]))"
+                      " or on() vector(0)", "{{Name}}")], width=8),
         Panel("Node memory used", "Physical memory used per Ray node.",
               [Target("ray_node_mem_used / ray_node_mem_total", "{{instance}}")], unit="percentunit", min=0, max=1,
               width=12),
