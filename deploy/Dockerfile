@@ -82,13 +82,17 @@ RUN --mount=type=secret,id=extra_ca --mount=type=bind,source=deploy/with-extra-c
 WORKDIR /app
 COPY pyproject.toml README.md ./
 RUN --mount=type=secret,id=extra_ca --mount=type=bind,source=deploy/with-extra-ca.sh,target=/usr/local/bin/with-extra-ca \
-    mkdir -p vgaifoso_core services \
-    && touch vgaifoso_core/__init__.py services/__init__.py \
+    for p in vgaifoso_core vgaifoso_demonstrators vgaifoso_experiments vgaifoso_reporting vgaifoso_cli services; do \
+      mkdir -p $p && touch $p/__init__.py; done \
     && sh /usr/local/bin/with-extra-ca uv pip install --default-index "${PACKAGE_INDEX_URL}" \
        "ray[default]==${RAY_VERSION}" -e . \
     && python -c "import ray, torch; assert ray.__version__ == '${RAY_VERSION}', ray.__version__; print('ray', ray.__version__, 'torch', torch.__version__)"
 
 COPY vgaifoso_core ./vgaifoso_core
+COPY vgaifoso_demonstrators ./vgaifoso_demonstrators
+COPY vgaifoso_experiments ./vgaifoso_experiments
+COPY vgaifoso_reporting ./vgaifoso_reporting
+COPY vgaifoso_cli ./vgaifoso_cli
 COPY services ./services
 COPY configs ./configs
 COPY experts ./experts

@@ -133,3 +133,17 @@ def test_copied_paths_exist_and_secrets_are_ignored():
     for path in ("pyproject.toml", "vgaifoso_core/config.py", "services/cli.py", "configs/main.toml",
                  "experts/Hopper-v5/policy.pt"):
         assert not excluded(path), path
+
+
+def test_every_package_of_the_project_is_in_the_image():
+    """Each top-level package pyproject.toml installs is stubbed for the dependency layer's editable
+    install and copied in whole: a package left out would import on a checkout and fail in the image."""
+    import tomllib
+
+    include = tomllib.loads((REPO / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"]["find"]["include"]
+    packages = [p.rstrip("*") for p in include]
+    copied = {copy.split()[0] for copy in instructions("COPY") if not copy.startswith("--")}
+    stub_loop = next(run for run in instructions("RUN") if "touch $p/__init__.py" in run)
+    for package in packages:
+        assert package in copied, f"{package} is not copied into the image"
+        assert package in stub_loop, f"{package} has no stub for the editable install"
