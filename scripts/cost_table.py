@@ -25,7 +25,8 @@ import numpy as np
 from vgaifoso_core import config as config_mod
 from vgaifoso_core.config import TrainConfig
 from vgaifoso_core.phase_times import PHASES_FILE
-from vgaifoso_experiments.sweep_spec import CONFIG_FILE, SUMMARY_FILE, flatten
+from vgaifoso_core.run_folder import CONFIG_FILE, SUMMARY_FILE
+from vgaifoso_experiments.sweep_spec import flatten
 
 MAIN = Path(__file__).resolve().parent.parent / "configs" / "main.toml"
 IGNORED = ("seed", "final_eval_episodes")

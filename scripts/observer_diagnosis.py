@@ -28,7 +28,8 @@ from vgaifoso_core.discriminator import Discriminator
 from vgaifoso_core.envs import play_episodes
 from vgaifoso_core.frames import stacks_to_channels
 from vgaifoso_core.observer import StateObserver
-from vgaifoso_core.trainer import CHECKPOINT_FILE, load_run_policy
+from vgaifoso_core.run_folder import CHECKPOINT_FILE
+from vgaifoso_core.trainer import load_run_policy
 
 
 def rollout(act, env_cfg, episodes: int, seed: int) -> list[tuple[np.ndarray, np.ndarray]]:

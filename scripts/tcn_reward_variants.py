@@ -24,7 +24,8 @@ from vgaifoso_core.checkpoint import load_checkpoint
 from vgaifoso_core.demos import load_demo_video
 from vgaifoso_core.envs import play_episodes
 from vgaifoso_core.tcn import TCNEmbedder
-from vgaifoso_core.trainer import CHECKPOINT_FILE, load_run_policy
+from vgaifoso_core.run_folder import CHECKPOINT_FILE
+from vgaifoso_core.trainer import load_run_policy
 
 
 def video_variants(frames: np.ndarray, shift: int) -> dict[str, np.ndarray]:

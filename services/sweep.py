@@ -37,8 +37,8 @@ from vgaifoso_core.config import CPUS_ENV
 from vgaifoso_experiments.run_lock import busy_message
 
 from .commands import train_command
-from vgaifoso_experiments.sweep_spec import (LOG_FILE, SUMMARY_FILE, SWEEP_CONFIG_FILE, PlannedRun, RunStatus, SpecError,
-                                      SweepSpec, load_spec, move_aside_partial, plan_runs)
+from vgaifoso_core.run_folder import SUMMARY_FILE, SWEEP_CONFIG_FILE, RunFolder, RunStatus
+from vgaifoso_experiments.sweep_spec import PlannedRun, SpecError, SweepSpec, load_spec, plan_runs
 
 LOCK_FILE = ".sweep.lock"
 
@@ -109,7 +109,7 @@ class Job:
 
     @property
     def log(self) -> Path:
-        return self.run.run_dir / LOG_FILE
+        return RunFolder(self.run.run_dir).log
 
 
 class SweepLock:
@@ -214,7 +214,7 @@ def prepare(jobs: Sequence[Job], log: Callable[[str], None]) -> None:
             continue
         run.run_dir.mkdir(parents=True, exist_ok=True)
         if run.status is RunStatus.PARTIAL:
-            moved = move_aside_partial(run.run_dir)
+            moved = RunFolder(run.run_dir).move_aside_partial()
             log(f"{run.name}: killed before its first checkpoint; its metrics moved to {moved.name}, starting over")
         (run.run_dir / SWEEP_CONFIG_FILE).write_text(config_mod.to_toml(run.config))
         job.argv = train_argv(run, demos)

@@ -16,8 +16,8 @@ from vgaifoso_core import config as config_mod
 from vgaifoso_core.algorithms import ALGORITHMS
 from vgaifoso_core.demos import StatesPurpose, load_demo_video, load_expert_states
 from vgaifoso_core.paths import REPO_ROOT
-from vgaifoso_experiments.sweep_spec import (RunStatus, SpecError, load_spec, move_aside_partial, parse_spec, plan_runs,
-                                      run_config, run_status)
+from vgaifoso_core.run_folder import RunFolder, RunStatus
+from vgaifoso_experiments.sweep_spec import SpecError, load_spec, parse_spec, plan_runs, run_config
 from vgaifoso_core.trainer import ImitationTrainer
 
 
@@ -285,7 +285,27 @@ def test_plan_classifies_real_folders(tmp_path, ip_demos):
     assert changed[0].status is RunStatus.COMPLETE
     assert changed[0].config_changes == ("total_steps: 512 -> 1024",)
 
-    moved = move_aside_partial(seed2)
-    assert moved.name == "metrics.jsonl.aborted-1" and run_status(seed2) is RunStatus.NEW
+    moved = RunFolder(seed2).move_aside_partial()
+    assert moved.name == "metrics.jsonl.aborted-1" and RunFolder(seed2).status() is RunStatus.NEW
     shutil.copy(moved, seed2 / "metrics.jsonl")
-    assert move_aside_partial(seed2).name == "metrics.jsonl.aborted-2"
+    assert RunFolder(seed2).move_aside_partial().name == "metrics.jsonl.aborted-2"
+
+
+def test_run_folder_owns_the_files_and_reads_them(tmp_path):
+    """RunFolder: a new folder, its run.json, its metrics rows and its summary, as the trainer writes them."""
+    folder = RunFolder(tmp_path / "run")
+    assert folder.status() is RunStatus.NEW and folder.run_info() is None and folder.engine() is None
+    assert folder.metrics_rows() == [] and folder.read_summary() is None
+    folder.write_run_info(tmp_path / "demos.npz", "ray", "abc")
+    assert folder.run_info() == {"demos": str((tmp_path / "demos.npz").resolve()), "engine": "ray",
+                                 "demos_frames_sha256": "abc"}
+    assert folder.engine() == "ray"
+    folder.metrics.write_text('{"iteration": 1}\n\n{"iteration": 2}\n')
+    assert folder.status() is RunStatus.PARTIAL and [r["iteration"] for r in folder.metrics_rows()] == [1, 2]
+    folder.check_new()  # no checkpoint yet: a new run may start here
+    folder.checkpoint.write_bytes(b"x")
+    assert folder.status() is RunStatus.INTERRUPTED
+    with pytest.raises(ValueError, match="already holds a run"):
+        folder.check_new()
+    folder.summary.write_text('{"env_steps": 512}')
+    assert folder.status() is RunStatus.COMPLETE and folder.read_summary() == {"env_steps": 512}

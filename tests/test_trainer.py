@@ -14,7 +14,7 @@ from conftest import tiny_config
 from vgaifoso_core.checkpoint import load_checkpoint
 from vgaifoso_core.algorithms import ALGORITHMS
 from vgaifoso_core.demos import ExpertStates, StatesPurpose, load_demo_video, load_expert_states
-from vgaifoso_experiments.sweep_spec import RunStatus, run_status
+from vgaifoso_core.run_folder import RunFolder, RunStatus
 from vgaifoso_core.faults import EngineFault, RunStopped
 from vgaifoso_core.metric_schema import undeclared
 from vgaifoso_core.trainer import METRICS_FILE, ImitationTrainer, load_run_policy
@@ -378,7 +378,7 @@ def test_a_finished_run_trained_on_is_not_complete_until_it_finishes_again(ip_de
     """`--resume RUN --total-steps N` on a finished run: stopped on the way, the folder must read as
     interrupted (a sweep resumes it), not complete with the old summary."""
     make_trainer("gaifo", ip_demos, tmp_path, total_steps=512).run()
-    assert run_status(tmp_path) is RunStatus.COMPLETE
+    assert RunFolder(tmp_path).status() is RunStatus.COMPLETE
 
     def stop(_metrics: dict) -> None:
         raise KeyboardInterrupt
@@ -388,4 +388,4 @@ def test_a_finished_run_trained_on_is_not_complete_until_it_finishes_again(ip_de
     longer.listeners.append(stop)
     with pytest.raises(KeyboardInterrupt):
         longer.run()
-    assert run_status(tmp_path) is RunStatus.INTERRUPTED
+    assert RunFolder(tmp_path).status() is RunStatus.INTERRUPTED

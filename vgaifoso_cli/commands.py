@@ -30,7 +30,7 @@ from vgaifoso_core.inputs import UsageError, config_integer, integer, real
 from vgaifoso_demonstrators.minari_demos import DEFAULT_TOLERANCE  # Minari itself is imported only by the commands that use it
 from vgaifoso_core.paths import REPO_ROOT, cache_dir, cache_entry_lock, safe_name
 from vgaifoso_experiments.run_lock import hold_run_lock
-from vgaifoso_experiments.sweep_spec import RUN_FILE, run_engine
+from vgaifoso_core.run_folder import SUMMARY_FILE, RunFolder
 
 EXPERT_CONFIGS = REPO_ROOT / "configs" / "experts"
 DEFAULT_DEMO_EPISODES = 20  # the paper's largest demo count, so 1/5/10/20 all come from one recording
@@ -241,7 +241,7 @@ def resumed_engine(args: argparse.Namespace) -> str | None:
     (cmd_train then says what is wrong with the folder)."""
     resume = getattr(args, "resume", None)
     try:
-        return run_engine(Path(resume)) if resume else None
+        return RunFolder(resume).engine() if resume else None
     except (OSError, ValueError, AttributeError):
         return None
 
@@ -286,14 +286,15 @@ def _train(args: argparse.Namespace, out: Path, new_cfg: TrainConfig | None, eng
     """cmd_train's body, under the folder's lock: a new run of new_cfg, or (None) a resume of `out`."""
     from vgaifoso_core.checkpoint import load_checkpoint
     from vgaifoso_reporting.plots import plot_learning_curve, side_by_side_video
-    from vgaifoso_core.trainer import CHECKPOINT_FILE, ImitationTrainer
+    from vgaifoso_core.trainer import ImitationTrainer
 
     resume = new_cfg is None
+    folder = RunFolder(out)
     if resume:
-        run = json.loads((out / RUN_FILE).read_text()) if (out / RUN_FILE).is_file() else None
-        if run is None or not (out / CHECKPOINT_FILE).is_file():
+        run = folder.run_info()
+        if run is None or not folder.checkpoint.is_file():
             raise _not_a_run(out)
-        tree = load_checkpoint(out / CHECKPOINT_FILE, require=CHECKPOINT_KEYS)
+        tree = load_checkpoint(folder.checkpoint, require=CHECKPOINT_KEYS)
         cfg = config_mod.from_dict(tree["config"])
         for flag, have in (("algo", cfg.algo), ("env", cfg.env.id)):
             asked = getattr(args, flag, None)
@@ -318,8 +319,7 @@ def _train(args: argparse.Namespace, out: Path, new_cfg: TrainConfig | None, eng
         demos_path = Path(run["demos"])
     else:
         cfg = new_cfg
-        if (out / CHECKPOINT_FILE).exists():
-            raise ValueError(f"{out} already holds a run; choose another --out or --resume it (nothing was overwritten)")
+        folder.check_new()
         demos_path = Path(args.demos) if args.demos else default_demos(cfg.env)
     demo = load_demo_video(demos_path, expect=cfg.env)
     trained_on = frames_sha256(demo.first(cfg.num_demos))
@@ -335,9 +335,7 @@ def _train(args: argparse.Namespace, out: Path, new_cfg: TrainConfig | None, eng
         trainer.restore(tree)
         _log(f"resumed {out} at iteration {trainer.iteration}, {trainer.engine.env_steps} env steps")
     else:
-        out.mkdir(parents=True, exist_ok=True)
-        (out / RUN_FILE).write_text(json.dumps({"demos": str(demos_path.resolve()), "engine": engine_kind,
-                                                "demos_frames_sha256": trained_on}) + "\n")
+        folder.write_run_info(demos_path, engine_kind, trained_on)
     summary = trainer.run()  # closes the engine, also on errors
     curve = plot_learning_curve(out, f"{cfg.algo} on {cfg.env.id}")
     video = side_by_side_video(out, trainer.demo, trainer.acting.deterministic_action, cfg.env)
@@ -350,7 +348,7 @@ def _train(args: argparse.Namespace, out: Path, new_cfg: TrainConfig | None, eng
 def cmd_eval(args: argparse.Namespace) -> int:
     from vgaifoso_core.evaluation import FINAL_EVAL_KEY, held_out_evaluation, held_out_summary, run_episodes
     from vgaifoso_core.returns import normalized_return
-    from vgaifoso_core.trainer import SUMMARY_FILE, load_run_policy, write_summary
+    from vgaifoso_core.trainer import load_run_policy, write_summary
 
     if args.sampled and args.noise_scale not in (0.0, 1.0):
         raise ValueError(f"--noise-scale {args.noise_scale} with --sampled (scale 1): give one of them")

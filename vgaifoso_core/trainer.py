@@ -31,6 +31,7 @@ from .faults import EngineFault, RunStopped
 from .imitation import ABSORBING_REWARD_KEY, ObserverRole, make_reward_model
 from .metric_schema import SKIP_REASON_KEYS, SKIPPED_KEYS, progress_parts
 from .phase_times import discriminator_seconds
+from .run_folder import CHECKPOINT_FILE, CONFIG_FILE, METRICS_FILE, POLICY_FILE, SUMMARY_FILE  # noqa: F401  (the trainer's files)
 from .ppo import Policy, PPOLearner
 from .replay import PairedReplay, observer_fifo_capacity
 from .returns import normalized_return
@@ -38,11 +39,6 @@ from .rollout import RolloutCollector
 from .seeding import RoleSeeds, resolve_device, seed_everything
 from . import strict_json
 
-CHECKPOINT_FILE = "checkpoint.pt"
-POLICY_FILE = "policy.pt"
-METRICS_FILE = "metrics.jsonl"
-CONFIG_FILE = "config.toml"
-SUMMARY_FILE = "summary.json"
 
 
 @dataclass(frozen=True)

@@ -25,7 +25,7 @@ from pathlib import Path
 from vgaifoso_core import metric_schema
 from vgaifoso_core import strict_json
 from vgaifoso_core.phase_times import PHASES_FILE, phase_totals
-from .sweep_spec import CONFIG_FILE, METRICS_FILE, SUMMARY_FILE
+from vgaifoso_core.run_folder import CONFIG_FILE, METRICS_FILE, SUMMARY_FILE
 
 ARCHIVE_DIR = "runs"
 # In every archive: what it is. A folder at DIR/runs without it (the user's own run folders, for a

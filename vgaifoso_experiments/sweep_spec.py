@@ -44,8 +44,6 @@ value of the wrong type is refused with the key named, as for config files.
 from __future__ import annotations
 
 import dataclasses
-import enum
-import json
 from collections.abc import Mapping
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -55,17 +53,11 @@ from vgaifoso_core import config as config_mod
 from vgaifoso_core.algorithms import ALGORITHMS
 from vgaifoso_core.config import RANGES, ConfigError, Range, TrainConfig, read_toml
 from vgaifoso_core.paths import safe_name
+from vgaifoso_core.run_folder import CONFIG_FILE, RunFolder, RunStatus
+
 from .run_lock import busy_pid
 
 SHIPPED_DEMO_EPISODES = 20  # what the default (shipped-expert) demo recording holds: vgaifoso_cli.commands.DEFAULT_DEMO_EPISODES
-SUMMARY_FILE = "summary.json"  # the trainer's names (vgaifoso_core.trainer); repeated to keep this module light
-CHECKPOINT_FILE = "checkpoint.pt"
-METRICS_FILE = "metrics.jsonl"
-CONFIG_FILE = "config.toml"
-RUN_FILE = "run.json"  # what a run folder needs to be resumed: where its demos are, which engine ran it
-SWEEP_CONFIG_FILE = "sweep_config.toml"
-"""The config the sweep asked for, written into the run folder and passed to `vgaifoso train --config`."""
-LOG_FILE = "train.log"
 """The run's stdout and stderr, appended to on every start or resume."""
 
 
@@ -336,23 +328,6 @@ def config_differences(a: TrainConfig, b: TrainConfig) -> list[str]:
 # -- planning ------------------------------------------------------------------------------------
 
 
-class RunStatus(str, enum.Enum):
-    """What the sweep does with a grid point, from its folder alone."""
-
-    # summary.json exists: skipped.
-    COMPLETE = "complete"
-    # checkpoint.pt without summary.json: resumed with `vgaifoso train --resume`.
-    INTERRUPTED = "interrupted"
-    # metrics.jsonl without a checkpoint (killed before its first one): its metrics are moved aside
-    # (metrics.jsonl.aborted-N, never deleted) and the run starts over.
-    PARTIAL = "partial"
-    # Nothing there yet: started.
-    NEW = "new"
-    # A live process holds the folder's lock (a `vgaifoso train` started by hand, or by another
-    # sweep): left alone, whatever its files say.
-    RUNNING = "running"
-
-
 @dataclass(frozen=True)
 class PlannedRun:
     """One grid point and what its folder says about it."""
@@ -379,19 +354,6 @@ class PlannedRun:
         return run_name(self.env, self.algo, self.num_demos, self.seed)
 
 
-def run_status(run_dir: Path) -> RunStatus:
-    """What the folder's files say (whether a process holds it is plan_runs' to ask)."""
-    run_dir = Path(run_dir)
-    if (run_dir / SUMMARY_FILE).is_file():
-        return RunStatus.COMPLETE
-    if (run_dir / CHECKPOINT_FILE).is_file():
-        return RunStatus.INTERRUPTED
-    metrics = run_dir / METRICS_FILE
-    if metrics.is_file() and metrics.stat().st_size > 0:
-        return RunStatus.PARTIAL
-    return RunStatus.NEW
-
-
 def _saved_config(run_dir: Path) -> TrainConfig | None:
     try:
         return config_mod.load_toml(run_dir / CONFIG_FILE)
@@ -406,29 +368,13 @@ def plan_runs(spec: SweepSpec) -> list[PlannedRun]:
         run_dir = spec.run_dir(env, algo, k, seed)
         cfg = run_config(spec, env, algo, k, seed)
         holder = busy_pid(run_dir)
-        status = RunStatus.RUNNING if holder is not None else run_status(run_dir)
+        status = RunStatus.RUNNING if holder is not None else RunFolder(run_dir).status()
         engine, changes = None, ()
         if status in (RunStatus.COMPLETE, RunStatus.INTERRUPTED):
             saved = _saved_config(run_dir)
             changes = tuple(config_differences(saved, cfg)) if saved is not None else ("config.toml unreadable",)
         if status is RunStatus.INTERRUPTED:
-            engine = run_engine(run_dir)
+            engine = RunFolder(run_dir).engine()
         planned.append(PlannedRun(env, algo, k, seed, run_dir, cfg, spec.demos.get(env), status, engine, changes,
                                   holder))
     return planned
-
-
-def run_engine(run_dir: Path) -> str | None:
-    """The engine ("serial" or "ray") that `vgaifoso train` recorded in a run folder; None without run.json."""
-    path = run_dir / RUN_FILE
-    return json.loads(path.read_text()).get("engine") if path.is_file() else None
-
-
-def move_aside_partial(run_dir: Path) -> Path:
-    """Rename a partial run's metrics.jsonl to metrics.jsonl.aborted-N (first free N); returns the new path."""
-    n = 1
-    while (Path(run_dir) / f"{METRICS_FILE}.aborted-{n}").exists():
-        n += 1
-    target = Path(run_dir) / f"{METRICS_FILE}.aborted-{n}"
-    (Path(run_dir) / METRICS_FILE).rename(target)
-    return target

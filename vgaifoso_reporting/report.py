@@ -37,7 +37,8 @@ from .paper_numbers import PAPER_ENV_STEPS, PAPER_NUM_DEMOS, paper_number
 from vgaifoso_experiments.run_archive import ARCHIVE_DIR, check_nothing_dropped, dedupe_runs, write_archive
 from vgaifoso_experiments.stats import Curve, Interval, aggregate_curves, first_reaching, iqm, t_interval
 from vgaifoso_core.strict_json import row_with_nan
-from vgaifoso_experiments.sweep_spec import CONFIG_FILE, METRICS_FILE, SUMMARY_FILE, flatten
+from vgaifoso_core.run_folder import CONFIG_FILE, METRICS_FILE, SUMMARY_FILE
+from vgaifoso_experiments.sweep_spec import flatten
 
 CURVES_FILE = "learning_curves.png"
 VARIANT_CURVES_FILE = "learning_curves_variants.png"

@@ -19,7 +19,8 @@ from services.cli import main as cli_main
 from services.sweep import Job, SweepLock, prepare, ray_capacity, run_sweep
 from vgaifoso_core import config as config_mod
 from vgaifoso_experiments.run_lock import hold_run_lock
-from vgaifoso_experiments.sweep_spec import SWEEP_CONFIG_FILE, RunStatus, load_spec, plan_runs
+from vgaifoso_core.run_folder import SWEEP_CONFIG_FILE, RunStatus
+from vgaifoso_experiments.sweep_spec import load_spec, plan_runs
 
 IP = "InvertedPendulum-v5"
 

@@ -1,0 +1,136 @@
+"""The run folder: one owner for its file names, its run.json, its status and its metrics rows.
+
+A run folder is what `vgaifoso train` writes and everything else reads: the trainer (checkpoints,
+metrics, summary), sweeps (what to skip, resume or start), reports and their archives, the scripts.
+Each of them names the folder's files through `RunFolder`, so a name or a format changes here alone.
+
+Light (no torch) so that sweep planning and reports can read it.
+"""
+
+from __future__ import annotations
+
+import enum
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+CHECKPOINT_FILE = "checkpoint.pt"
+"""Everything a resume needs: the config, every role's state, the counters."""
+POLICY_FILE = "policy.pt"
+"""The policy alone (small), for evaluation and videos."""
+METRICS_FILE = "metrics.jsonl"
+"""One JSON row per iteration (keys: vgaifoso_core.metric_schema)."""
+CONFIG_FILE = "config.toml"
+"""The run's whole config, every key written out."""
+SUMMARY_FILE = "summary.json"
+"""Written once the run has ended: the run is complete."""
+RUN_FILE = "run.json"
+"""What a resume needs besides the checkpoint: where the demos are, which engine ran it, their frames' hash."""
+LOG_FILE = "train.log"
+"""A sweep's run's output."""
+SWEEP_CONFIG_FILE = "sweep_config.toml"
+"""The config a sweep wrote for the run it starts."""
+
+
+class RunStatus(str, enum.Enum):
+    """What a run folder's files say about it."""
+
+    # summary.json exists: complete.
+    COMPLETE = "complete"
+    # checkpoint.pt without summary.json: resumable with `vgaifoso train --resume`.
+    INTERRUPTED = "interrupted"
+    # metrics.jsonl without a checkpoint (killed before its first one): a sweep moves its metrics aside
+    # (metrics.jsonl.aborted-N, never deleted) and starts it over.
+    PARTIAL = "partial"
+    # Nothing there yet.
+    NEW = "new"
+    # A live process holds the folder's lock (a sweep's plan says so; the files alone cannot).
+    RUNNING = "running"
+
+
+@dataclass(frozen=True)
+class RunFolder:
+    """One run's folder."""
+
+    path: Path
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "path", Path(self.path))
+
+    @property
+    def checkpoint(self) -> Path:
+        return self.path / CHECKPOINT_FILE
+
+    @property
+    def policy(self) -> Path:
+        return self.path / POLICY_FILE
+
+    @property
+    def metrics(self) -> Path:
+        return self.path / METRICS_FILE
+
+    @property
+    def config(self) -> Path:
+        return self.path / CONFIG_FILE
+
+    @property
+    def summary(self) -> Path:
+        return self.path / SUMMARY_FILE
+
+    @property
+    def run_file(self) -> Path:
+        return self.path / RUN_FILE
+
+    @property
+    def log(self) -> Path:
+        return self.path / LOG_FILE
+
+    def status(self) -> RunStatus:
+        """What the files say (whether a process holds the folder is the lock's to tell)."""
+        if self.summary.is_file():
+            return RunStatus.COMPLETE
+        if self.checkpoint.is_file():
+            return RunStatus.INTERRUPTED
+        if self.metrics.is_file() and self.metrics.stat().st_size > 0:
+            return RunStatus.PARTIAL
+        return RunStatus.NEW
+
+    def run_info(self) -> dict[str, Any] | None:
+        """run.json, or None where the folder has none."""
+        return json.loads(self.run_file.read_text()) if self.run_file.is_file() else None
+
+    def engine(self) -> str | None:
+        """The engine ("serial" or "ray") `vgaifoso train` recorded; None without run.json."""
+        info = self.run_info()
+        return None if info is None else info.get("engine")
+
+    def write_run_info(self, demos: Path, engine: str, demos_frames_sha256: str) -> None:
+        """Create the folder and its run.json: the start of a new run."""
+        self.path.mkdir(parents=True, exist_ok=True)
+        self.run_file.write_text(json.dumps({"demos": str(Path(demos).resolve()), "engine": engine,
+                                             "demos_frames_sha256": demos_frames_sha256}) + "\n")
+
+    def check_new(self) -> None:
+        """ValueError if the folder already holds a run: a new run never overwrites one."""
+        if self.checkpoint.exists():
+            raise ValueError(f"{self.path} already holds a run; choose another --out or --resume it (nothing was overwritten)")
+
+    def metrics_rows(self) -> list[dict[str, Any]]:
+        """The metrics rows, oldest first; none where there is no file."""
+        if not self.metrics.is_file():
+            return []
+        return [json.loads(line) for line in self.metrics.read_text().splitlines() if line.strip()]
+
+    def read_summary(self) -> dict[str, Any] | None:
+        """summary.json, or None while the run has not ended."""
+        return json.loads(self.summary.read_text()) if self.summary.is_file() else None
+
+    def move_aside_partial(self) -> Path:
+        """Rename a partial run's metrics.jsonl to metrics.jsonl.aborted-N (the first free N); the new path."""
+        n = 1
+        while (self.path / f"{METRICS_FILE}.aborted-{n}").exists():
+            n += 1
+        target = self.path / f"{METRICS_FILE}.aborted-{n}"
+        self.metrics.rename(target)
+        return target
