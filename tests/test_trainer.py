@@ -17,7 +17,7 @@ from vgaifoso_core.demos import ExpertStates, StatesPurpose, load_demo_video, lo
 from vgaifoso_core.run_folder import RunFolder, RunStatus
 from vgaifoso_core.faults import EngineFault, RunStopped
 from vgaifoso_core.metric_schema import undeclared
-from vgaifoso_core.trainer import METRICS_FILE, ImitationTrainer, load_run_policy
+from vgaifoso_core.trainer import METRICS_FILE, Engine, ImitationTrainer, load_run_policy
 
 
 def make_trainer(algo, ip_demos, out, expert_states=None, **changes):
@@ -108,7 +108,9 @@ def test_flatten_learned_by_hand():
 
 @pytest.mark.parametrize("algo", ALGORITHMS)
 def test_every_algorithm_runs_and_writes_its_folder(algo, ip_demos, tmp_path):
-    summary = make_trainer(algo, ip_demos, tmp_path).run()
+    trainer = make_trainer(algo, ip_demos, tmp_path)
+    assert isinstance(trainer.engine, Engine)  # the interface services' RayEngine offers too
+    summary = trainer.run()
     assert summary["env_steps"] == 512 and summary["iterations"] == 2
     rows = [json.loads(line) for line in (tmp_path / METRICS_FILE).read_text().splitlines()]
     assert [r["env_steps"] for r in rows] == [256, 512]

@@ -15,6 +15,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Protocol, runtime_checkable
 
 import numpy as np
 import torch
@@ -52,6 +53,27 @@ class RunInfo:
 def _fmt_duration(seconds: float) -> str:
     seconds = int(max(0, seconds))
     return f"{seconds // 60}m{seconds % 60:02d}s"
+
+
+@runtime_checkable
+class Engine(Protocol):
+    """What `ImitationTrainer`'s loop asks of an engine: `SerialEngine` below, and services' `RayEngine`."""
+
+    cfg: TrainConfig  # the config it runs (on Ray: the workers' envs set the batch)
+
+    @property
+    def policy(self) -> Policy: ...
+
+    @property
+    def env_steps(self) -> int: ...
+
+    def iterate(self, iteration: int) -> dict[str, float]: ...
+
+    def state_dict(self) -> dict: ...
+
+    def load_state_dict(self, tree: dict) -> None: ...
+
+    def close(self) -> None: ...
 
 
 class SerialEngine:
@@ -189,7 +211,7 @@ class ImitationTrainer:
     checkpoints and stops. `run()` returns the summary it also writes."""
 
     def __init__(self, cfg: TrainConfig, demo: DemoVideo, expert_states: ExpertStates | None, out_dir: Path,
-                 log: Callable[[str], None] | None = None, engine_factory: Callable[..., SerialEngine] | None = None,
+                 log: Callable[[str], None] | None = None, engine_factory: Callable[..., Engine] | None = None,
                  listeners: list[Callable[[dict], None]] | None = None):
         self.cfg = cfg
         self.out_dir = Path(out_dir)

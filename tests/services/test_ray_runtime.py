@@ -16,6 +16,7 @@ from conftest import assert_same_tree, tiny_config  # noqa: E402
 from replay_fixtures import redis_launcher, redis_server  # noqa: E402, F401  (pytest fixtures)
 from services.coordinator import RayEngine, RuntimeOptions  # noqa: E402
 from vgaifoso_core.metric_schema import undeclared  # noqa: E402
+from vgaifoso_core.trainer import Engine  # noqa: E402
 from vgaifoso_core.demos import StatesPurpose, load_demo_video, load_expert_states  # noqa: E402
 from vgaifoso_core.imitation import ABSORBING_REWARD_KEY  # noqa: E402
 from vgaifoso_core.trainer import ImitationTrainer  # noqa: E402
@@ -94,6 +95,7 @@ def test_overlapped_schedule_collects_the_next_batch_while_the_learners_learn(ip
     assert t.engine._next is None  # the last iteration of the run sends no collection off
     assert all(np.isfinite(r["observer_loss"]) and np.isfinite(r["ppo_policy_loss"]) for r in rows)
     assert undeclared(k for r in rows for k in r) == []  # every key the Ray engine writes is in the schema
+    assert isinstance(t.engine, Engine)  # the interface the trainer's loop runs on, as SerialEngine
     t.engine.close()  # its workers hold the cluster's CPUs
     # the strict schedule on the same seed: PPO always starts from the policy that acted
     strict = trainer("vgaifo-so", ip_demos, tmp_path / "strict")
