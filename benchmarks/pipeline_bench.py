@@ -33,7 +33,8 @@ import torch
 from vgaifoso_core import config as config_mod
 from vgaifoso_cli.commands import default_demos
 from vgaifoso_core.config import TrainConfig
-from vgaifoso_core.demos import StatesPurpose, load_demo_video, load_expert_states
+from vgaifoso_core.algorithms import algorithm
+from vgaifoso_core.demos import load_demo_video, load_expert_states
 from vgaifoso_core.discriminator import Discriminator
 from vgaifoso_core.envs import PairedEnv
 from vgaifoso_core.observer import StateObserver
@@ -101,7 +102,7 @@ def bare_costs(cfg: TrainConfig, state_dim: int, action_dim: int, threads: int) 
 def _demos(cfg: TrainConfig):
     path = default_demos(cfg.env)
     video = load_demo_video(path, expect=cfg.env)
-    purpose = StatesPurpose.GAIFO_PRIVILEGED if cfg.algo == "gaifo" else StatesPurpose.OBSERVER_ANALYSIS
+    purpose = algorithm(cfg.algo).expert_states  # the benchmark runs vgaifo-so and gaifo, which both read them
     return video, load_expert_states(path, video, purpose)
 
 
