@@ -57,13 +57,16 @@ def check_replay(spec: str, run_id: str, cfg) -> None:
     """Before Ray starts or anything is written: the replay store answers, takes the password, has the
     database asked for, and has room for at least the observer's FIFO of frames. A refusal names
     --replay (with the password masked) and the fix."""
+    from vgaifoso_core.replay import store_capacity
+
     from .replay import RedisStore, open_store
     from .replay.store import StoreError
 
+    capacity = store_capacity(cfg)
     try:
-        with open_store(spec, run_id, cfg.observer.fifo_capacity) as store:
+        with open_store(spec, run_id, capacity) as store:
             if isinstance(store, RedisStore) and cfg.is_visual:
-                store.check_room(cfg.observer.fifo_capacity, cfg.env.frame_height * cfg.env.frame_width * 3)
+                store.check_room(capacity, cfg.env.frame_height * cfg.env.frame_width * 3)
     except (StoreError, ValueError) as exc:
         raise UsageError(f"--replay {inputs.redacted(spec)}: {exc}") from None
 

@@ -33,7 +33,7 @@ from vgaifoso_core.algorithms import algorithm
 from vgaifoso_core.faults import EngineFault
 from vgaifoso_core.imitation import ABSORBING_REWARD_KEY
 from vgaifoso_core.ppo import Policy, PPOBatch
-from vgaifoso_core.replay import iteration_capacity, observer_fifo_capacity
+from vgaifoso_core.replay import store_capacity
 from vgaifoso_core.seeding import RoleSeeds
 from vgaifoso_core.trainer import rollout_metrics
 
@@ -115,9 +115,7 @@ class RayEngine:
         self.run_id = runtime.run_id or uuid.uuid4().hex[:12]
         worker_cfg = replace(cfg, env=replace(cfg.env, num_envs=runtime.envs_per_worker))
         self.cfg = replace(cfg, env=replace(cfg.env, num_envs=runtime.workers * runtime.envs_per_worker))
-        # Capacity: the observer's FIFO, and always two iterations of every worker's records (under the
-        # overlapped schedule the next iteration's records arrive before the learners read this one's).
-        capacity = max(observer_fifo_capacity(self.cfg), iteration_capacity(self.cfg))
+        capacity = store_capacity(self.cfg)
         self._replay_actor = None
         if runtime.replay is None and cfg.is_visual:
             self._replay_actor = ReplayActor.remote(capacity, self.run_id)

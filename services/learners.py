@@ -24,7 +24,7 @@ from vgaifoso_core.algorithms import algorithm
 from vgaifoso_core.imitation import ImitatorTransitions, ObserverRole, make_reward_model
 from vgaifoso_core.observer import ObserverReading
 from vgaifoso_core.ppo import PolicyWeights, PPOBatch, PPOLearner
-from vgaifoso_core.replay import iteration_capacity, observer_fifo_capacity
+from vgaifoso_core.replay import frames_per_iteration, observer_fifo_capacity
 from vgaifoso_core.seeding import resolve_device, seed_everything
 
 from .replay.store import Key
@@ -125,7 +125,7 @@ class RewardLearner(FrameMirroring):
         self.store = store_factory() if cfg.is_visual else None
         self.mirror = None
         if cfg.is_visual and not algorithm(cfg.algo).has_observer:
-            self.mirror = ReplayMirror(self.store, iteration_capacity(cfg), _frame_shape(cfg), state_dim)
+            self.mirror = ReplayMirror(self.store, frames_per_iteration(cfg), _frame_shape(cfg), state_dim)
         self.rng = np.random.default_rng(seed)
         self.generator = torch.Generator().manual_seed(seed)
         self.model = make_reward_model(cfg, state_dim, demo, self.mirror.replay if self.mirror is not None else None,

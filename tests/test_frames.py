@@ -108,3 +108,20 @@ def test_frames_handed_over_read_only_become_tensors_without_aliasing_them():
     writable = np.zeros(3, np.float32)
     numpy_to_tensor(writable)[1] = 5.0
     assert writable.tolist() == [0.0, 5.0, 0.0]  # shared, as torch.as_tensor does
+
+
+def test_replay_capacities_hold_an_iteration_and_every_one_in_flight():
+    """By hand, for 2 envs x 128 steps (256 per iteration): an iteration adds at most 2 x 256 frames (a
+    step's and a reset's) + 2 x 2 (each env's first frame and the older one its stack reaches); the FIFO
+    never holds less, the store two iterations under the overlapped schedule."""
+    from dataclasses import replace
+
+    from conftest import tiny_config
+    from vgaifoso_core.replay import frames_per_iteration, observer_fifo_capacity, store_capacity
+
+    cfg = tiny_config("vgaifo-so")
+    small = replace(cfg, observer=replace(cfg.observer, fifo_capacity=100))
+    assert cfg.batch_steps == 256 and frames_per_iteration(cfg) == 516
+    assert observer_fifo_capacity(cfg) == cfg.observer.fifo_capacity == 50_000 == store_capacity(cfg)
+    assert observer_fifo_capacity(small) == 516 == store_capacity(small)
+    assert store_capacity(replace(small, schedule="overlap")) == 1032

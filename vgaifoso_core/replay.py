@@ -20,15 +20,23 @@ def uniform_ranks(u: np.ndarray, size: int) -> list[int]:
     return [min(math.floor(float(x) * size), size - 1) for x in u]
 
 
-def observer_fifo_capacity(cfg: TrainConfig) -> int:
-    """Frames the observer's FIFO holds: `observer.fifo_capacity`, and never less than two batches (each
-    step adds at most two frames, its own and a reset's), so an iteration's frames are all held."""
-    return max(cfg.observer.fifo_capacity, 2 * cfg.batch_steps + cfg.env.num_envs)
-
-
-def iteration_capacity(cfg: TrainConfig) -> int:
-    """Frames that hold one iteration's transitions with their stacks' older frames: two batches."""
+def frames_per_iteration(cfg: TrainConfig) -> int:
+    """The most frames one iteration adds and reads: each step's own frame and, where its episode ended,
+    the reset's (two batches), and each env's first frame with the older frame its stack reaches back to."""
     return 2 * cfg.batch_steps + 2 * cfg.env.num_envs
+
+
+def observer_fifo_capacity(cfg: TrainConfig) -> int:
+    """Frames the observer's FIFO holds: `observer.fifo_capacity`, and never less than an iteration's,
+    so an iteration's frames are all held when the observer reads them."""
+    return max(cfg.observer.fifo_capacity, frames_per_iteration(cfg))
+
+
+def store_capacity(cfg: TrainConfig) -> int:
+    """Records the shared replay store keeps: the observer's FIFO, and every iteration in flight (under
+    the overlapped schedule the next iteration's records arrive before the learners read this one's)."""
+    in_flight = 2 if cfg.schedule == "overlap" else 1
+    return max(observer_fifo_capacity(cfg), in_flight * frames_per_iteration(cfg))
 
 
 class PairedReplay:
