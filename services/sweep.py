@@ -37,7 +37,7 @@ from vgaifoso_core.config import CPUS_ENV
 from vgaifoso_experiments.run_lock import busy_message
 
 from .commands import train_command
-from vgaifoso_core.run_folder import SUMMARY_FILE, SWEEP_CONFIG_FILE, RunFolder, RunStatus
+from vgaifoso_core.run_folder import SWEEP_CONFIG_FILE, RunFolder, RunStatus
 from vgaifoso_experiments.sweep_spec import PlannedRun, SpecError, SweepSpec, load_spec, plan_runs
 
 LOCK_FILE = ".sweep.lock"
@@ -165,11 +165,13 @@ def _alive(pid: int) -> bool:
 def _summary_numbers(run_dir: Path) -> tuple[float | None, float]:
     """(normalized return, wall seconds) from a run's summary.json; None / NaN where it lacks them."""
     try:
-        summary = json.loads((run_dir / SUMMARY_FILE).read_text())
+        summary = RunFolder(run_dir).read_summary()
     except (OSError, ValueError):
         return None, math.nan
+    if summary is None:
+        return None, math.nan
     norm, wall = summary.get("normalized_return"), summary.get("wall_time_s")
-    return (float(norm) if isinstance(norm, (int, float)) else None,
+    return (float(norm) if isinstance(norm, (int, float)) and math.isfinite(norm) else None,
             float(wall) if isinstance(wall, (int, float)) else math.nan)
 
 
@@ -345,7 +347,7 @@ def run_sweep(spec: SweepSpec, serial: bool = False, address: str | None = None,
 
     def on_finish(job: Job, result: dict) -> None:
         job.wall_s = float(result.get("wall_s", math.nan))
-        finished = result.get("rc") == 0 and (job.run.run_dir / SUMMARY_FILE).is_file()
+        finished = result.get("rc") == 0 and RunFolder(job.run.run_dir).summary.is_file()
         if finished:
             job.outcome = "resumed" if job.run.status is RunStatus.INTERRUPTED else "done"
             job.normalized_return = _summary_numbers(job.run.run_dir)[0]

@@ -54,6 +54,19 @@ def tiny_config(algo: str, **changes):
     return replace(cfg, **changes) if changes else cfg
 
 
+def expert_states_for(algo: str, demos: Path, video, *, even_unread: bool = False):
+    """The expert's states as `vgaifoso train` loads them for `algo` (None where the registry says it
+    reads none); with `even_unread`, states for every algorithm (for the analysis where it names no
+    purpose), to prove that those which must not learn from them ignore them."""
+    from vgaifoso_core.algorithms import algorithm
+    from vgaifoso_core.demos import StatesPurpose, load_expert_states
+
+    purpose = algorithm(algo).reads_expert_states(True)
+    if purpose is None and even_unread:
+        purpose = StatesPurpose.OBSERVER_ANALYSIS
+    return None if purpose is None else load_expert_states(demos, video, purpose)
+
+
 def assert_same_tree(a, b, path: str = "tree") -> None:
     """Nested checkpoint trees equal leaf by leaf: tensors and arrays exactly, the rest by ==."""
     if isinstance(a, dict):

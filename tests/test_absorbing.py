@@ -15,7 +15,7 @@ from conftest import tiny_config
 from test_trainer import make_trainer
 from vgaifoso_core.metric_schema import undeclared
 from vgaifoso_core.imitation import ABSORBING_REWARD_KEY, TransitionInputs, terminal_demo_transitions
-from vgaifoso_core.trainer import METRICS_FILE
+from vgaifoso_core.run_folder import METRICS_FILE
 
 
 def test_without_the_option_inputs_are_the_plain_pairs():

@@ -15,7 +15,8 @@ from vgaifoso_core.algorithms import ALGORITHMS, CONTROLS, REGISTRY, Algorithm, 
 from vgaifoso_core.config import ConfigError, validate
 from vgaifoso_core.demos import StatesPurpose, load_demo_video
 from vgaifoso_core.imitation import RewardModel
-from vgaifoso_core.trainer import METRICS_FILE, ImitationTrainer
+from vgaifoso_core.run_folder import METRICS_FILE
+from vgaifoso_core.trainer import ImitationTrainer
 
 
 def test_entries_are_consistent():
@@ -25,6 +26,8 @@ def test_entries_are_consistent():
         assert not a.has_observer or a.needs_frames, a.name  # an observer reads the imitator's frames
         assert not a.expert_states_required or a.expert_states is not None, a.name
         assert a.learners == (3 if a.has_observer else 2)
+    # the observer options belong to the method alone: its control has the observer and an untrained D
+    assert [a.name for a in REGISTRY.values() if a.trains_on_observed_states] == ["vgaifo-so"]
     # the only reader of privileged states for training is GAIfO; the observer's analysis only measures
     assert [a.name for a in REGISTRY.values() if a.expert_states is StatesPurpose.GAIFO_PRIVILEGED] == ["gaifo"]
     with pytest.raises(KeyError, match="choose from vgaifo-so, gaifo"):

@@ -20,7 +20,7 @@ from vgaifoso_core.discriminator import Discriminator
 from vgaifoso_core.divergence import SKIPPED
 from vgaifoso_core.joint import joint_steps
 from vgaifoso_core.observer import StateObserver
-from vgaifoso_core.trainer import METRICS_FILE
+from vgaifoso_core.run_folder import METRICS_FILE
 
 STATE_DIM, K, H = 3, 2, 64
 

@@ -9,7 +9,8 @@ from __future__ import annotations
 import pytest
 
 from vgaifoso_core.config import from_dict
-from vgaifoso_core.demos import StatesPurpose, load_demo_video, load_expert_states
+from conftest import expert_states_for
+from vgaifoso_core.demos import load_demo_video
 from vgaifoso_core.trainer import ImitationTrainer
 
 
@@ -17,8 +18,7 @@ def run(algo, ip_demos, tmp_path, total_steps):
     cfg = from_dict({"algo": algo, "seed": 0, "total_steps": total_steps, "num_demos": 3, "eval_episodes": 3,
                      "stop_at_normalized_return": 0.95, "checkpoint_every": 100})
     video = load_demo_video(ip_demos, expect=cfg.env)
-    purpose = StatesPurpose.GAIFO_PRIVILEGED if algo == "gaifo" else StatesPurpose.OBSERVER_ANALYSIS
-    trainer = ImitationTrainer(cfg, video, load_expert_states(ip_demos, video, purpose), tmp_path, log=lambda _l: None)
+    trainer = ImitationTrainer(cfg, video, expert_states_for(algo, ip_demos, video), tmp_path, log=lambda _l: None)
     untrained = trainer.evaluate(3, seed=99)["normalized_return"]
     trainer.run()
     return untrained, trainer.best_normalized

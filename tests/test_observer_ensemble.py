@@ -15,7 +15,8 @@ from vgaifoso_core.metric_schema import undeclared
 from vgaifoso_core.config import ConfigError, ObserverConfig, from_dict, validate
 from vgaifoso_core.demos import StatesPurpose, load_demo_video, load_expert_states
 from vgaifoso_core.observer import StateObserver
-from vgaifoso_core.trainer import METRICS_FILE, ImitationTrainer
+from vgaifoso_core.run_folder import METRICS_FILE
+from vgaifoso_core.trainer import ImitationTrainer
 
 
 def square_frames(positions: np.ndarray, size: int = 64) -> np.ndarray:

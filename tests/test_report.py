@@ -12,9 +12,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from conftest import tiny_config
+from conftest import expert_states_for, tiny_config
 from vgaifoso_cli.commands import main as core_main
-from vgaifoso_core.demos import StatesPurpose, load_demo_video, load_expert_states
+from vgaifoso_core.demos import load_demo_video
 from vgaifoso_reporting.paper_numbers import env_family, paper_number
 from vgaifoso_core.phase_times import PHASES_FILE, phase_totals
 from vgaifoso_reporting.report import (CURVES_FILE, DEMO_COUNT_FILE, OBSERVER_FILE, RESULTS_FILE, VARIANT_CURVES_FILE, RunRecord,
@@ -29,8 +29,7 @@ T975 = {1: 12.7062047, 2: 4.3026527, 3: 3.1824463}  # Student t, two-sided 95%, 
 def train(root: Path, name: str, ip_demos: Path, algo: str, seed: int, **changes) -> Path:
     cfg = tiny_config(algo, seed=seed, **changes)
     video = load_demo_video(ip_demos, expect=cfg.env)
-    purpose = {"gaifo": StatesPurpose.GAIFO_PRIVILEGED, "vgaifo-so": StatesPurpose.OBSERVER_ANALYSIS}.get(algo)
-    states = load_expert_states(ip_demos, video, purpose) if purpose else None
+    states = expert_states_for(algo, ip_demos, video)
     out = root / name
     ImitationTrainer(cfg, video, states, out, log=lambda _l: None).run()
     return out
@@ -424,7 +423,7 @@ def test_json_written_holds_no_nan_and_reads_back_as_nan(tmp_path):
     """What the trainer and the archive write (strict_json.dumps) parses under a strict reader, with
     non-finite numbers as null, and the report's reader turns those nulls back into nan."""
     from vgaifoso_core import strict_json
-    from vgaifoso_reporting.report import read_jsonl
+    from vgaifoso_core.run_folder import RunFolder
 
     row = {"iteration": 2, "loss": math.nan, "kl": np.float32("inf"), "returns": [1.5, -math.inf], "ok": 0.25}
     assert json.dumps({"loss": math.nan}) == "{\"loss\": NaN}"  # the default writer: what strict readers refuse
@@ -432,7 +431,7 @@ def test_json_written_holds_no_nan_and_reads_back_as_nan(tmp_path):
     parsed = json.loads(text, parse_constant=_refuse_constant)
     assert parsed == {"iteration": 2, "loss": None, "kl": None, "returns": [1.5, None], "ok": 0.25}
     (tmp_path / "metrics.jsonl").write_text(text + "\n")
-    (back,) = read_jsonl(tmp_path / "metrics.jsonl")
+    (back,) = RunFolder(tmp_path).metrics_rows()
     assert math.isnan(back["loss"]) and math.isnan(back["kl"]) and back["ok"] == 0.25 and back["iteration"] == 2
     with pytest.raises(TypeError):
         strict_json.dumps({"not json": object()})  # anything else JSON cannot hold still fails loudly

@@ -10,22 +10,21 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import tiny_config
+from conftest import expert_states_for, tiny_config
 from vgaifoso_core.checkpoint import load_checkpoint
 from vgaifoso_core.algorithms import ALGORITHMS
-from vgaifoso_core.demos import ExpertStates, StatesPurpose, load_demo_video, load_expert_states
-from vgaifoso_core.run_folder import RunFolder, RunStatus
+from vgaifoso_core.demos import ExpertStates, load_demo_video
+from vgaifoso_core.run_folder import METRICS_FILE, RunFolder, RunStatus
 from vgaifoso_core.faults import EngineFault, RunStopped
 from vgaifoso_core.metric_schema import undeclared
-from vgaifoso_core.trainer import METRICS_FILE, Engine, ImitationTrainer, load_run_policy
+from vgaifoso_core.trainer import Engine, ImitationTrainer, load_run_policy
 
 
 def make_trainer(algo, ip_demos, out, expert_states=None, **changes):
     cfg = tiny_config(algo, **changes)
     video = load_demo_video(ip_demos, expect=cfg.env)
-    if expert_states is None and algo in ("gaifo", "vgaifo-so"):
-        purpose = StatesPurpose.GAIFO_PRIVILEGED if algo == "gaifo" else StatesPurpose.OBSERVER_ANALYSIS
-        expert_states = load_expert_states(ip_demos, video, purpose)
+    if expert_states is None:
+        expert_states = expert_states_for(algo, ip_demos, video)
     return ImitationTrainer(cfg, video, expert_states, out, log=lambda _line: None)
 
 
@@ -216,8 +215,7 @@ def expert_states_changes(algo, ip_demos, tmp_path, plant=None) -> list[str]:
     """The learned tensors that differ after an iteration between runs given the real expert states and
     scrambled ones (with `plant` put into the scrambled run)."""
     video = load_demo_video(ip_demos)
-    purpose = StatesPurpose.GAIFO_PRIVILEGED if algo == "gaifo" else StatesPurpose.OBSERVER_ANALYSIS
-    real = load_expert_states(ip_demos, video, purpose)
+    real = expert_states_for(algo, ip_demos, video, even_unread=True)
     a = make_trainer(algo, ip_demos, tmp_path / "a", expert_states=real)
     b = make_trainer(algo, ip_demos, tmp_path / "b", expert_states=scrambled(real))
     if plant is not None:

@@ -319,7 +319,9 @@ def _train(args: argparse.Namespace, out: Path, new_cfg: TrainConfig | None, eng
         demos_path = Path(run["demos"])
     else:
         cfg = new_cfg
-        folder.check_new()
+        if folder.holds_run():
+            raise ValueError(f"--out {out}: that folder already holds a run; choose another --out or --resume it "
+                             "(nothing was overwritten)")
         demos_path = Path(args.demos) if args.demos else default_demos(cfg.env)
     demo = load_demo_video(demos_path, expect=cfg.env)
     trained_on = frames_sha256(demo.first(cfg.num_demos))
@@ -348,7 +350,7 @@ def _train(args: argparse.Namespace, out: Path, new_cfg: TrainConfig | None, eng
 def cmd_eval(args: argparse.Namespace) -> int:
     from vgaifoso_core.evaluation import FINAL_EVAL_KEY, held_out_evaluation, held_out_summary, run_episodes
     from vgaifoso_core.returns import normalized_return
-    from vgaifoso_core.trainer import load_run_policy, write_summary
+    from vgaifoso_core.trainer import load_run_policy
 
     if args.sampled and args.noise_scale not in (0.0, 1.0):
         raise ValueError(f"--noise-scale {args.noise_scale} with --sampled (scale 1): give one of them")
@@ -356,8 +358,8 @@ def cmd_eval(args: argparse.Namespace) -> int:
     seed = 777 if args.seed is None else args.seed
     if args.held_out and (noise_scale > 0 or args.seed is not None):
         raise ValueError("--held-out evaluates the mean action on the held-out seeds: drop --seed, --sampled and --noise-scale")
-    summary_path = Path(args.run_dir) / SUMMARY_FILE
-    if args.held_out and not summary_path.is_file():
+    folder = RunFolder(args.run_dir)
+    if args.held_out and not folder.summary.is_file():
         raise ValueError(f"--held-out: {args.run_dir} has no {SUMMARY_FILE} (the run is not complete); its final "
                          "evaluation is recorded when it ends")
     policy, cfg, tree = load_run_policy(Path(args.run_dir))
@@ -370,8 +372,8 @@ def cmd_eval(args: argparse.Namespace) -> int:
     if args.held_out:
         result = held_out_evaluation(act, cfg.env, args.episodes)
         final = held_out_summary(result, tree["random_return"], tree["demonstrator_return"])
-        write_summary(Path(args.run_dir), {**json.loads(summary_path.read_text()), FINAL_EVAL_KEY: final})
-        _log(f"recorded as the run's held-out final evaluation in {summary_path}")
+        folder.write_summary({**folder.read_summary(), FINAL_EVAL_KEY: final})
+        _log(f"recorded as the run's held-out final evaluation in {folder.summary}")
     else:
         result = run_episodes(act, cfg.env, args.episodes, seed=seed)
     out = {"normalized_return": normalized_return(result.mean_return, tree["random_return"], tree["demonstrator_return"]),

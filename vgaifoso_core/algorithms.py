@@ -43,6 +43,12 @@ class Algorithm:
     build: Callable[[RewardContext], RewardModel]
 
     @property
+    def trains_on_observed_states(self) -> bool:
+        """Its discriminator learns on the observer's predicted states (the method itself; not the
+        control, whose D stays untrained): the observer options (joint loss, confidence, novelty) are its."""
+        return self.has_observer and not self.control
+
+    @property
     def learners(self) -> int:
         """Learner actors on Ray: policy and reward, and the observer's where it has one."""
         return 3 if self.has_observer else 2

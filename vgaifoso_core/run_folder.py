@@ -11,9 +11,13 @@ from __future__ import annotations
 
 import enum
 import json
+import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
+
+from . import strict_json
+from .strict_json import row_with_nan
 
 CHECKPOINT_FILE = "checkpoint.pt"
 """Everything a resume needs: the config, every role's state, the counters."""
@@ -31,6 +35,14 @@ LOG_FILE = "train.log"
 """A sweep's run's output."""
 SWEEP_CONFIG_FILE = "sweep_config.toml"
 """The config a sweep wrote for the run it starts."""
+
+
+def replace_text(path: Path, text: str) -> None:
+    """Write `text` whole beside `path` and swap it in (os.replace), so that a reader, or a process
+    killed on the way, finds the old file or the new one, never half of either."""
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
 
 
 class RunStatus(str, enum.Enum):
@@ -111,20 +123,45 @@ class RunFolder:
         self.run_file.write_text(json.dumps({"demos": str(Path(demos).resolve()), "engine": engine,
                                              "demos_frames_sha256": demos_frames_sha256}) + "\n")
 
-    def check_new(self) -> None:
-        """ValueError if the folder already holds a run: a new run never overwrites one."""
-        if self.checkpoint.exists():
-            raise ValueError(f"{self.path} already holds a run; choose another --out or --resume it (nothing was overwritten)")
+    def holds_run(self) -> bool:
+        """Whether a run has checkpointed here: a new run must not start over it."""
+        return self.checkpoint.exists()
 
     def metrics_rows(self) -> list[dict[str, Any]]:
-        """The metrics rows, oldest first; none where there is no file."""
+        """The metrics rows, oldest first, their nulls read back as nan; none where there is no file.
+        A half-written last line (a run still writing it, or killed while it did) is left out; a bad
+        line before it is an error, since it would be a row lost from the middle of the curve."""
+        return [row_with_nan(row) for _line, row in self._metric_lines()]
+
+    def _metric_lines(self) -> list[tuple[str, dict[str, Any]]]:
+        """(line, parsed row) of each complete metrics line; see `metrics_rows`."""
         if not self.metrics.is_file():
             return []
-        return [json.loads(line) for line in self.metrics.read_text().splitlines() if line.strip()]
+        lines = [line for line in self.metrics.read_text().splitlines() if line.strip()]
+        parsed = []
+        for n, line in enumerate(lines, 1):
+            try:
+                parsed.append((line, json.loads(line)))
+            except json.JSONDecodeError:
+                if n == len(lines):
+                    break
+                raise ValueError(f"{self.metrics}: line {n} is not a JSON row") from None
+        return parsed
+
+    def keep_metrics_through(self, iteration: int) -> None:
+        """Drop the metrics rows after `iteration` (those a run killed after its last checkpoint logged),
+        swapping the file in whole: a process killed here leaves the old rows, cut the same way next time."""
+        if self.metrics.is_file():
+            kept = [line for line, row in self._metric_lines() if row["iteration"] <= iteration]
+            replace_text(self.metrics, "".join(line + "\n" for line in kept))
+
+    def write_summary(self, summary: dict[str, Any]) -> None:
+        """summary.json, the mark of a finished run (a sweep's plan and a report read it), swapped in whole."""
+        replace_text(self.summary, strict_json.dumps(summary, indent=2) + "\n")
 
     def read_summary(self) -> dict[str, Any] | None:
-        """summary.json, or None while the run has not ended."""
-        return json.loads(self.summary.read_text()) if self.summary.is_file() else None
+        """summary.json with its nulls read back as nan, or None while the run has not ended."""
+        return row_with_nan(json.loads(self.summary.read_text())) if self.summary.is_file() else None
 
     def move_aside_partial(self) -> Path:
         """Rename a partial run's metrics.jsonl to metrics.jsonl.aborted-N (the first free N); the new path."""

@@ -7,9 +7,7 @@ batch; update the policy with PPO; evaluate on the true reward; log and checkpoi
 
 from __future__ import annotations
 
-import json
 import math
-import os
 import sys
 import time
 from collections.abc import Callable
@@ -32,7 +30,7 @@ from .faults import EngineFault, RunStopped
 from .imitation import ABSORBING_REWARD_KEY, ObserverRole, make_reward_model
 from .metric_schema import SKIP_REASON_KEYS, SKIPPED_KEYS, progress_parts
 from .phase_times import discriminator_seconds
-from .run_folder import CHECKPOINT_FILE, CONFIG_FILE, METRICS_FILE, POLICY_FILE, SUMMARY_FILE  # noqa: F401  (the trainer's files)
+from .run_folder import RunFolder
 from .ppo import Policy, PPOLearner
 from .replay import PairedReplay, observer_fifo_capacity
 from .returns import normalized_return
@@ -193,19 +191,6 @@ def learner_throughput(cfg: TrainConfig, metrics: dict[str, float]) -> dict[str,
     return out
 
 
-def replace_text(path: Path, text: str) -> None:
-    """Write `text` whole beside `path` and swap it in (os.replace), so that a reader, or a process
-    killed on the way, finds the old file or the new one, never half of either."""
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
-
-
-def write_summary(run_dir: Path, summary: dict) -> None:
-    """summary.json, the mark of a finished run (a sweep's plan and a report read it), swapped in whole."""
-    replace_text(Path(run_dir) / SUMMARY_FILE, strict_json.dumps(summary, indent=2) + "\n")
-
-
 class ImitationTrainer:
     """Runs one imitation run into `out_dir`: the engine iterates, this loop evaluates, logs,
     checkpoints and stops. `run()` returns the summary it also writes."""
@@ -215,6 +200,7 @@ class ImitationTrainer:
                  listeners: list[Callable[[dict], None]] | None = None):
         self.cfg = cfg
         self.out_dir = Path(out_dir)
+        self.folder = RunFolder(self.out_dir)
         self.log = log or (lambda line: print(line, file=sys.stderr, flush=True))
         seed_everything(cfg.seed, cfg.torch_threads)
         self.device = resolve_device(cfg.device)
@@ -277,16 +263,16 @@ class ImitationTrainer:
     def run(self) -> dict:
         cfg = self.cfg
         self.out_dir.mkdir(parents=True, exist_ok=True)
-        (self.out_dir / CONFIG_FILE).write_text(config_mod.to_toml(cfg))
+        self.folder.config.write_text(config_mod.to_toml(cfg))
         # A run trained on (--resume --total-steps) is running again: complete only when this finishes, so that
         # a sweep resumes it, and a report does not count it finished, should it stop on the way.
-        (self.out_dir / SUMMARY_FILE).unlink(missing_ok=True)
+        self.folder.summary.unlink(missing_ok=True)
         self.log(f"{cfg.algo} on {cfg.env.id}: {cfg.num_iterations} iterations of {cfg.batch_steps} steps, "
                  f"{self.demo.num_episodes} demos (return {self.info.demonstrator_return:.1f}, random "
                  f"{self.info.random_return:.1f}), device {self.device}, out {self.out_dir}")
         stopped_early = False
         try:
-            with open(self.out_dir / METRICS_FILE, "a") as metrics_file:
+            with open(self.folder.metrics, "a") as metrics_file:
                 while self.iteration < cfg.num_iterations:
                     try:
                         metrics = self._iteration()
@@ -319,7 +305,7 @@ class ImitationTrainer:
             "demonstrator_return": self.info.demonstrator_return, "random_return": self.info.random_return,
             "num_demos": self.demo.num_episodes, **self.last_eval, FINAL_EVAL_KEY: final_eval,
         }
-        write_summary(self.out_dir, summary)
+        self.folder.write_summary(summary)
         return summary
 
     def _stop(self, fault: EngineFault) -> None:
@@ -368,14 +354,14 @@ class ImitationTrainer:
     def save(self) -> None:
         """Full state for resuming, and the policy alone (small) for evaluation."""
         start = time.perf_counter()
-        save_checkpoint(self.out_dir / CHECKPOINT_FILE, {
+        save_checkpoint(self.folder.checkpoint, {
             "config": config_mod.to_dict(self.cfg),
             "iteration": self.iteration,
             "wall_time_s": self.elapsed_before + time.time() - self.start_time,
             "engine": self.engine.state_dict(),
             "run_info": {"demonstrator_return": self.info.demonstrator_return, "random_return": self.info.random_return},
         })
-        save_policy(self.out_dir / POLICY_FILE, self.engine.policy, self.cfg, self.info, self.engine.env_steps)
+        save_policy(self.folder.policy, self.engine.policy, self.cfg, self.info, self.engine.env_steps)
         self.saved_iteration = self.iteration
         self._checkpoint_seconds = time.perf_counter() - start
 
@@ -386,11 +372,7 @@ class ImitationTrainer:
         self.iteration = self.saved_iteration = int(tree["iteration"])
         self.elapsed_before = float(tree["wall_time_s"])
         self.engine.load_state_dict(tree["engine"])
-        path = self.out_dir / METRICS_FILE
-        if path.is_file():
-            kept = [line for line in path.read_text().splitlines()
-                    if line.strip() and json.loads(line)["iteration"] <= self.iteration]
-            replace_text(path, "".join(line + "\n" for line in kept))
+        self.folder.keep_metrics_through(self.iteration)
 
 
 def save_policy(path: Path, policy: Policy, cfg: TrainConfig, info: RunInfo, env_steps: int) -> None:
@@ -404,7 +386,7 @@ def save_policy(path: Path, policy: Policy, cfg: TrainConfig, info: RunInfo, env
 
 def load_run_policy(run_dir: Path) -> tuple[Policy, TrainConfig, dict]:
     """The latest policy of a run folder, its config and the saved fields (env steps, normalization)."""
-    tree = load_checkpoint(Path(run_dir) / POLICY_FILE,
+    tree = load_checkpoint(RunFolder(run_dir).policy,
                            require=("config", "state_dim", "action_dim", "network", "obs_rms", "version"),
                            fix="evaluate another run, or train this one again (its checkpoint.pt is not read here)")
     cfg = config_mod.from_dict(tree["config"])

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 from collections.abc import Callable
 from pathlib import Path
 
@@ -11,15 +10,10 @@ import numpy as np
 from vgaifoso_core.config import EnvConfig
 from vgaifoso_core.demos import DemoVideo
 from vgaifoso_core.envs import PairedEnv, play_episode
-from vgaifoso_core.strict_json import row_with_nan
+from vgaifoso_core.run_folder import RunFolder
 
 CURVE_FILE = "learning_curve.png"
 VIDEO_FILE = "expert_vs_imitator.gif"
-
-
-def read_metrics(run_dir: Path) -> list[dict]:
-    path = Path(run_dir) / "metrics.jsonl"
-    return [row_with_nan(json.loads(line)) for line in path.read_text().splitlines() if line.strip()] if path.is_file() else []
 
 
 def plot_learning_curve(run_dir: Path, title: str) -> Path:
@@ -28,7 +22,7 @@ def plot_learning_curve(run_dir: Path, title: str) -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    rows = [r for r in read_metrics(run_dir) if "normalized_return" in r]
+    rows = [r for r in RunFolder(run_dir).metrics_rows() if "normalized_return" in r]
     fig, (ax_norm, ax_obs) = plt.subplots(1, 2, figsize=(10, 3.6))
     steps = [r["env_steps"] for r in rows]
     ax_norm.plot(steps, [r["normalized_return"] for r in rows], marker=".", label="imitator (deterministic)")
@@ -38,7 +32,7 @@ def plot_learning_curve(run_dir: Path, title: str) -> Path:
     ax_norm.set_ylabel("normalized return")
     ax_norm.set_title(title)
     ax_norm.legend(loc="lower right", fontsize=8)
-    obs_rows = [r for r in read_metrics(run_dir) if "observer_l2_error_expert" in r]
+    obs_rows = [r for r in RunFolder(run_dir).metrics_rows() if "observer_l2_error_expert" in r]
     if obs_rows:
         ax_obs.plot([r["iteration"] for r in obs_rows], [r["observer_l2_error_expert"] for r in obs_rows], label="expert (held out)")
         ax_obs.plot([r["iteration"] for r in obs_rows], [r["observer_l2_error_imitator"] for r in obs_rows], label="imitator")

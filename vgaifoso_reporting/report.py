@@ -20,7 +20,6 @@ evaluation/checkpoint/stop settings are kept apart as variants, labelled by the 
 
 from __future__ import annotations
 
-import json
 import math
 from collections import defaultdict
 from collections.abc import Iterable, Sequence
@@ -36,8 +35,7 @@ from vgaifoso_core.evaluation import FINAL_EVAL_KEY
 from .paper_numbers import PAPER_ENV_STEPS, PAPER_NUM_DEMOS, paper_number
 from vgaifoso_experiments.run_archive import ARCHIVE_DIR, check_nothing_dropped, dedupe_runs, write_archive
 from vgaifoso_experiments.stats import Curve, Interval, aggregate_curves, first_reaching, iqm, t_interval
-from vgaifoso_core.strict_json import row_with_nan
-from vgaifoso_core.run_folder import CONFIG_FILE, METRICS_FILE, SUMMARY_FILE
+from vgaifoso_core.run_folder import CONFIG_FILE, METRICS_FILE, RunFolder
 from vgaifoso_experiments.sweep_spec import flatten
 
 CURVES_FILE = "learning_curves.png"
@@ -156,18 +154,6 @@ class RunRecord:
         return Curve(tuple(float(r["iteration"]) for r in rows), tuple(float(r["observer_l2_error_expert"]) for r in rows))
 
 
-def read_jsonl(path: Path) -> list[dict]:
-    """The complete lines of a JSON-lines file (a half-written last line of a running run is left out)."""
-    rows = []
-    for line in Path(path).read_text().splitlines():
-        if line.strip():
-            try:
-                rows.append(row_with_nan(json.loads(line)))
-            except json.JSONDecodeError:
-                continue
-    return rows
-
-
 def load_run(run_dir: Path) -> RunRecord:
     """One run folder; raises ValueError with the reason when it cannot be read."""
     run_dir = Path(run_dir)
@@ -175,9 +161,11 @@ def load_run(run_dir: Path) -> RunRecord:
         cfg = config_mod.load_toml(run_dir / CONFIG_FILE)
     except ConfigError as exc:
         raise ValueError(f"its {CONFIG_FILE} does not load ({exc})") from None
-    rows = tuple(read_jsonl(run_dir / METRICS_FILE)) if (run_dir / METRICS_FILE).is_file() else ()
-    summary = row_with_nan(json.loads((run_dir / SUMMARY_FILE).read_text())) if (run_dir / SUMMARY_FILE).is_file() else None
-    return RunRecord(run_dir, cfg, rows, summary)
+    folder = RunFolder(run_dir)
+    try:
+        return RunRecord(run_dir, cfg, tuple(folder.metrics_rows()), folder.read_summary())
+    except (OSError, ValueError) as exc:
+        raise ValueError(str(exc)) from None
 
 
 def find_runs(paths: Iterable[str | Path]) -> tuple[list[RunRecord], list[str]]:

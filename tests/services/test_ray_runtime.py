@@ -12,12 +12,12 @@ import pytest
 
 ray = pytest.importorskip("ray")
 
-from conftest import assert_same_tree, tiny_config  # noqa: E402
+from conftest import assert_same_tree, expert_states_for, tiny_config  # noqa: E402
 from replay_fixtures import redis_launcher, redis_server  # noqa: E402, F401  (pytest fixtures)
 from services.coordinator import RayEngine, RuntimeOptions  # noqa: E402
 from vgaifoso_core.metric_schema import undeclared  # noqa: E402
 from vgaifoso_core.trainer import Engine  # noqa: E402
-from vgaifoso_core.demos import StatesPurpose, load_demo_video, load_expert_states  # noqa: E402
+from vgaifoso_core.demos import load_demo_video  # noqa: E402
 from vgaifoso_core.imitation import ABSORBING_REWARD_KEY  # noqa: E402
 from vgaifoso_core.trainer import ImitationTrainer  # noqa: E402
 
@@ -33,8 +33,7 @@ def trainer(algo, ip_demos, out, runtime=RuntimeOptions(workers=2, envs_per_work
     """A tiny run on Ray (`runtime`), or in one process with runtime=None."""
     cfg = tiny_config(algo, **changes)
     video = load_demo_video(ip_demos, expect=cfg.env)
-    purpose = StatesPurpose.GAIFO_PRIVILEGED if algo == "gaifo" else StatesPurpose.OBSERVER_ANALYSIS
-    states = load_expert_states(ip_demos, video, purpose)
+    states = expert_states_for(algo, ip_demos, video, even_unread=True)
     factory = None if runtime is None else functools.partial(RayEngine, runtime=runtime)
     return ImitationTrainer(cfg, video, states, out, log=lambda _l: None, engine_factory=factory)
 

@@ -6,14 +6,15 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from conftest import tiny_config
+from conftest import expert_states_for, tiny_config
 from services.coordinator import assemble, cpus_per_worker, gpus_per_learner
 from services.learners import RewardLearner
 from services.replay_mirror import ReplayMirror
 from services.replay import EmbeddedStore
 from services.rollout_worker import RolloutWorker
 from test_rollout import StackRecorder
-from vgaifoso_core.demos import StatesPurpose, load_demo_video, load_expert_states
+from vgaifoso_core.algorithms import algorithm
+from vgaifoso_core.demos import load_demo_video
 
 
 def worker_with_recorders(store, worker_id=0, seed=0):
@@ -85,9 +86,9 @@ def test_reward_learner_runs_the_core_models_on_the_store(algo, ip_demos):
     store = EmbeddedStore(10_000, "t")
     part = RolloutWorker(0, cfg, store if cfg.is_visual else None, run_id="t", seed=0).collect(64)
     video = load_demo_video(ip_demos)
-    states = load_expert_states(ip_demos, video, StatesPurpose.GAIFO_PRIVILEGED) if algo == "gaifo" else None
+    states = expert_states_for(algo, ip_demos, video)
     observer = None
-    if algo == "vgaifo-so":
+    if algorithm(algo).has_observer:
         observer, learner = split_learners(cfg, part, ip_demos, store, store)
     else:
         learner = RewardLearner(cfg, part.states.shape[2], video, states, lambda: store, seed=0)
@@ -108,7 +109,7 @@ def split_learners(cfg, part, ip_demos, observer_store, reward_store):
     from services.learners import ObserverLearner
 
     video = load_demo_video(ip_demos)
-    states = load_expert_states(ip_demos, video, StatesPurpose.OBSERVER_ANALYSIS)
+    states = expert_states_for(cfg.algo, ip_demos, video)
     observer = ObserverLearner(cfg, part.states.shape[2], video, states, lambda: observer_store, seed=1)
     return observer, RewardLearner(cfg, part.states.shape[2], video, None, lambda: reward_store, seed=0,
                                    observer=observer)
