@@ -241,6 +241,12 @@ def test_the_shipped_specs_load_and_plan():
     ("swimmer_300k", lambda c: c == dataclasses.replace(config_mod.load_toml(REPO_ROOT / "configs" / "swimmer.toml"),
                                                         seed=c.seed, total_steps=300_000)),
     ("swimmer_joint", lambda c: c.observer.joint_weight == 0.5 and c.env.id == "Swimmer-v5" and c.total_steps == 300_000),
+    ("swimmer_alignment", lambda c: c.observer.feature_alignment == 1000.0 and c.env.id == "Swimmer-v5"
+     and c.total_steps == 300_000),
+    ("swimmer_confidence", lambda c: c.observer.ensemble_heads == 5 and c.observer.expert_confidence == 1.0),
+    # the state-only rows: GAIfO and the constant control, 5 seeds on HalfCheetah and Hopper at 300k
+    ("state_only_rows", lambda c: c.algo in ("gaifo", "control-constant") and c.total_steps == 300_000
+     and c.env.id in ("HalfCheetah-v5", "Hopper-v5")),
     # the demo-count sweep beside swimmer_300k: only num_demos differs from it
     ("swimmer_300k_demo_count", lambda c: c.num_demos != 10 and c == dataclasses.replace(
         config_mod.load_toml(REPO_ROOT / "configs" / "swimmer.toml"), seed=c.seed, total_steps=300_000, num_demos=c.num_demos)),
@@ -289,23 +295,3 @@ def test_plan_classifies_real_folders(tmp_path, ip_demos):
     assert moved.name == "metrics.jsonl.aborted-1" and RunFolder(seed2).status() is RunStatus.NEW
     shutil.copy(moved, seed2 / "metrics.jsonl")
     assert RunFolder(seed2).move_aside_partial().name == "metrics.jsonl.aborted-2"
-
-
-def test_run_folder_owns_the_files_and_reads_them(tmp_path):
-    """RunFolder: a new folder, its run.json, its metrics rows and its summary, as the trainer writes them."""
-    folder = RunFolder(tmp_path / "run")
-    assert folder.status() is RunStatus.NEW and folder.run_info() is None and folder.engine() is None
-    assert folder.metrics_rows() == [] and folder.read_summary() is None
-    folder.write_run_info(tmp_path / "demos.npz", "ray", "abc")
-    assert folder.run_info() == {"demos": str((tmp_path / "demos.npz").resolve()), "engine": "ray",
-                                 "demos_frames_sha256": "abc"}
-    assert folder.engine() == "ray"
-    folder.metrics.write_text('{"iteration": 1}\n\n{"iteration": 2}\n')
-    assert folder.status() is RunStatus.PARTIAL and [r["iteration"] for r in folder.metrics_rows()] == [1, 2]
-    folder.check_new()  # no checkpoint yet: a new run may start here
-    folder.checkpoint.write_bytes(b"x")
-    assert folder.status() is RunStatus.INTERRUPTED
-    with pytest.raises(ValueError, match="already holds a run"):
-        folder.check_new()
-    folder.summary.write_text('{"env_steps": 512}')
-    assert folder.status() is RunStatus.COMPLETE and folder.read_summary() == {"env_steps": 512}

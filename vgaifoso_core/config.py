@@ -67,6 +67,7 @@ RANGES: dict[str, Range] = {
     "observer.expert_transitions_per_iteration": _BATCH, "observer.analysis_frames": _BATCH,
     "observer.joint_weight": Range(0.0, 1e6), "observer.ensemble_heads": Range(1, 64),
     "observer.expert_confidence": Range(0.0, 16.0), "observer.novelty_bonus": Range(0.0, 1e3),
+    "observer.feature_alignment": Range(0.0, 1e6),
     "discriminator.hidden_sizes": _WIDTH, "discriminator.learning_rate": _RATE,
     "discriminator.epochs": Range(1, 10**4), "discriminator.batch_size": _BATCH,
     "discriminator.gradient_penalty": Range(0.0, 1e6), "discriminator.warmup_iterations": Range(0, 10**7),
@@ -233,6 +234,11 @@ class ObserverConfig:
     # median over the iteration's frames, so that poses the observer reads least surely pay more and
     # the imitator's frames come to cover more of what the expert's video shows. 0: the paper's reward.
     novelty_bonus: float = 0.0
+    # Feature alignment (Deep CORAL): each of the observer's minibatches also draws as many frames of the
+    # expert's video, unlabeled, and the loss gains feature_alignment x the CORAL distance between the
+    # encoder's features on the two, so that the expert's frames are read with features the imitator's
+    # trained (no expert state is used). 0: the paper's observer.
+    feature_alignment: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -414,6 +420,7 @@ def validate(cfg: TrainConfig) -> None:
     if cfg.algo not in REGISTRY:
         raise ConfigError(f"config key 'algo' must be one of {describe()}")
     algo = REGISTRY[cfg.algo]
+    observed = describe(lambda a: a.trains_on_observed_states)
     checks = [  # (SACConfig orders its own keys)
         (cfg.device in ("auto", "cpu", "cuda"), "device", "must be auto, cpu or cuda"),
         (cfg.schedule in SCHEDULES, "schedule", f"must be one of {', '.join(SCHEDULES)}"),
@@ -429,18 +436,25 @@ def validate(cfg: TrainConfig) -> None:
         # Options that only some algorithms have, refused here so that a sweep fails at its plan, not mid-way.
         (cfg.observer.joint_weight == 0 or not cfg.discriminator.absorbing_state, "observer.joint_weight",
          "cannot be combined with discriminator.absorbing_state; turn one off"),
-        (cfg.observer.joint_weight == 0 or cfg.algo == "vgaifo-so", "observer.joint_weight",
-         f"trains a state observer with its discriminator (vgaifo-so), not {cfg.algo}; set it to 0 for this algorithm"),
+        (cfg.observer.joint_weight == 0 or algo.trains_on_observed_states, "observer.joint_weight",
+         f"trains a state observer with its discriminator ({observed}), not {cfg.algo}; set it to 0 for this algorithm"),
         (cfg.observer.joint_weight == 0 or cfg.observer.ensemble_heads == 1, "observer.joint_weight",
          "trains the observer's single head through D: set observer.ensemble_heads to 1 with it"),
         (cfg.observer.novelty_bonus == 0 or cfg.observer.ensemble_heads > 1, "observer.novelty_bonus",
          "pays for the disagreement of the observer's heads: set observer.ensemble_heads to 2 or more"),
-        (cfg.observer.novelty_bonus == 0 or cfg.algo == "vgaifo-so", "observer.novelty_bonus",
-         f"adds to VGAIfO-SO's reward, not {cfg.algo}'s; set it to 0 for this algorithm"),
+        (cfg.observer.novelty_bonus == 0 or algo.trains_on_observed_states, "observer.novelty_bonus",
+         f"adds to the reward of an observed-state discriminator ({observed}), not {cfg.algo}'s; "
+         "set it to 0 for this algorithm"),
         (cfg.observer.expert_confidence == 0 or cfg.observer.ensemble_heads > 1, "observer.expert_confidence",
          "weighs expert frames by the disagreement of the observer's heads: set observer.ensemble_heads to 2 or more"),
-        (cfg.observer.expert_confidence == 0 or cfg.algo == "vgaifo-so", "observer.expert_confidence",
-         f"weighs the expert's side of VGAIfO-SO's discriminator, not {cfg.algo}'s; set it to 0 for this algorithm"),
+        (cfg.observer.expert_confidence == 0 or algo.trains_on_observed_states, "observer.expert_confidence",
+         f"weighs the expert's side of an observed-state discriminator ({observed}), not {cfg.algo}'s; "
+         "set it to 0 for this algorithm"),
+        (cfg.observer.feature_alignment == 0 or algo.has_observer, "observer.feature_alignment",
+         f"aligns a state observer's features ({describe(lambda a: a.has_observer)}), not {cfg.algo}'s; "
+         "set it to 0 for this algorithm"),
+        (cfg.observer.feature_alignment == 0 or cfg.observer.joint_weight == 0, "observer.feature_alignment",
+         "cannot be combined with observer.joint_weight; turn one off"),
         (not cfg.discriminator.absorbing_state or algo.state_discriminator, "discriminator.absorbing_state",
          f"needs a discriminator over states ({describe(lambda a: a.state_discriminator)}), not {cfg.algo}; "
          "turn it off for this algorithm"),

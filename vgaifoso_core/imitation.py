@@ -181,12 +181,19 @@ class ObserverRole:
 
         def update() -> dict[str, float]:
             self.observer.observe_states(new_states)
-            losses = []
+            losses, alignment = [], []
             for _ in range(ocfg.epochs * ocfg.minibatches_per_epoch):
                 idx = self.replay.sample_indices(ocfg.batch_size, rng)
                 frames = self.replay.channel_stacks(idx, self.stack)
-                losses.append(self.observer.train_step(frames, self.replay.states(idx), self.generator))
-            return {"loss": float(np.mean(losses))}
+                expert = None
+                if ocfg.feature_alignment > 0:  # unlabeled expert frames: their features, never their states
+                    expert = self.demo.channel_stacks(rng.integers(0, self.demo.num_frames, ocfg.batch_size), self.stack)
+                losses.append(self.observer.train_step(frames, self.replay.states(idx), self.generator, expert))
+                alignment.append(self.observer.last_alignment_loss)
+            out = {"loss": float(np.mean(losses))}
+            if ocfg.feature_alignment > 0:
+                out["alignment_loss"] = float(np.mean(alignment))
+            return out
 
         with torch_threads(self.threads):
             return {f"observer_{k}": v for k, v in undo_on_divergence(self.observer, update).items()}

@@ -109,6 +109,19 @@ def ensemble_observer_loss(predicted_normalized: torch.Tensor, target_normalized
     return per_head.mean()
 
 
+def coral_loss(features_a: torch.Tensor, features_b: torch.Tensor) -> torch.Tensor:
+    """Deep CORAL's alignment loss (Sun and Saenko, 2016): ||C_a - C_b||_F^2 / (4 d^2), C the unbiased
+    covariance of each batch of d features [B, d]. Zero when the two batches' second-order statistics
+    match, whatever their means; each batch needs at least 2 rows."""
+    d = features_a.shape[1]
+
+    def covariance(f: torch.Tensor) -> torch.Tensor:
+        centred = f - f.mean(dim=0, keepdim=True)
+        return centred.T @ centred / (len(f) - 1)
+
+    return (covariance(features_a) - covariance(features_b)).pow(2).sum() / (4 * d * d)
+
+
 def head_disagreement(predicted_normalized: torch.Tensor) -> torch.Tensor:
     """[B]: the heads' variance (population, over K) averaged over state dimensions, from [B, K, D];
     0 with one head."""

@@ -100,6 +100,8 @@ SCHEMA: tuple[MetricKey, ...] = (
     _k("eval_std_return", "reward", "value", "evaluation", "spread of the evaluation episodes' returns", archived=True),
     # the observer
     _k("observer_loss", "normalized MSE", "value", "observer", "the observer's training loss"),
+    _k("observer_alignment_loss", "CORAL distance", "value", "observer",
+       "the CORAL distance between the encoder's features on imitator and expert frames (observer.feature_alignment)"),
     _k("observer_l2_error_imitator", "state units", "value", "observer", "L2 error on the imitator's own states"),
     _k("observer_l2_error_expert", "state units", "value", "observer",
        "L2 error on the expert's held-out states (measured, never trained on)", progress="obs L2 expert {:.3f}",

@@ -22,7 +22,7 @@ import torch.nn.functional as F
 
 from .config import ObserverConfig
 from .divergence import check_finite, gradient_norm
-from .losses import ensemble_observer_loss, head_disagreement
+from .losses import coral_loss, ensemble_observer_loss, head_disagreement
 from .networks import INFERENCE_CHUNK, CNNRegressor, FrameInputBuffer, forward_in_chunks
 from .normalization import RunningMeanStd
 
@@ -64,13 +64,17 @@ class StateObserver:
         self.target_rms = RunningMeanStd((state_dim,))
         self.updates = 0
         self._input = FrameInputBuffer(self.device)  # one minibatch's floats, reused
+        self._expert_input = FrameInputBuffer(self.device)
+        self.last_alignment_loss = float("nan")  # the CORAL term of the latest step (feature_alignment)
 
     def observe_states(self, states: np.ndarray) -> None:
         """Fold new imitator states into the target statistics (done before training on them)."""
         self.target_rms.update(states)
 
-    def train_step(self, frames: np.ndarray, states: np.ndarray, generator: torch.Generator | None = None) -> float:
-        """One gradient step on a minibatch: frames uint8 [B, H, W, C], true states [B, state_dim]."""
+    def train_step(self, frames: np.ndarray, states: np.ndarray, generator: torch.Generator | None = None,
+                   expert_frames: np.ndarray | None = None) -> float:
+        """One gradient step on a minibatch: frames uint8 [B, H, W, C], true states [B, state_dim]; with
+        `expert_frames` (unlabeled, `feature_alignment`), plus the CORAL term between the two's features."""
         self.net.train()
         x = random_shift(self._input(frames), self.cfg.augment_shift, generator)
         target = torch.as_tensor(self.target_rms.normalize(states), dtype=torch.float32, device=self.device)
@@ -78,7 +82,14 @@ class StateObserver:
         if self.heads > 1:  # online bootstrap: each head sees each sample Poisson(1) times
             rates = torch.ones(len(x), self.heads)
             resample = torch.poisson(rates, generator=generator).to(self.device)
-        loss = ensemble_observer_loss(self._heads(x), target, resample)
+        features = self.net.encoder(x)
+        heads = self.net.head(features).view(len(x), self.heads, self.state_dim)
+        loss = ensemble_observer_loss(heads, target, resample)
+        if expert_frames is not None:
+            expert = random_shift(self._expert_input(expert_frames), self.cfg.augment_shift, generator)
+            alignment = coral_loss(features, self.net.encoder(expert))
+            self.last_alignment_loss = alignment.item()
+            loss = loss + self.cfg.feature_alignment * alignment
         check_finite("state observer loss", loss)
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
