@@ -17,6 +17,7 @@ from vgaifoso_cli.commands import main as core_main
 from vgaifoso_core.demos import load_demo_video
 from vgaifoso_reporting.paper_numbers import env_family, paper_number
 from vgaifoso_core.phase_times import PHASES_FILE, phase_totals
+from vgaifoso_core.run_folder import RunFolder
 from vgaifoso_reporting.report import (CURVES_FILE, DEMO_COUNT_FILE, OBSERVER_FILE, RESULTS_FILE, VARIANT_CURVES_FILE, RunRecord,
                                   Series, find_runs, group_runs, make_report, results_markdown, table_row)
 from vgaifoso_experiments.run_archive import (ARCHIVE_DIR, ARCHIVED_KEYS, MAX_SLUG, ArchiveError, compact_row, dedupe_runs,
@@ -234,8 +235,9 @@ def test_a_run_read_twice_counts_once_and_a_new_run_joins_the_archive(runs, tmp_
     # a run's copy and its folder: the one with more rows is kept, here the folder of the longer run
     longer = tmp_path / "longer"
     shutil.copytree(runs / "gaifo-s6", longer)
+    RunFolder(longer).keep_metrics_through(99)  # as a resume does: the half-written line goes, then rows follow
     with open(longer / "metrics.jsonl", "a") as f:
-        f.write('\n{"iteration": 99, "env_steps": 99999, "wall_time_s": 1.0}\n')
+        f.write('{"iteration": 99, "env_steps": 99999, "wall_time_s": 1.0}\n')
     records, notes = find_runs([out / ARCHIVE_DIR, longer])
     kept, repeated = dedupe_runs(records)
     assert len(kept) == 9 and len(repeated) == 1
@@ -423,7 +425,6 @@ def test_json_written_holds_no_nan_and_reads_back_as_nan(tmp_path):
     """What the trainer and the archive write (strict_json.dumps) parses under a strict reader, with
     non-finite numbers as null, and the report's reader turns those nulls back into nan."""
     from vgaifoso_core import strict_json
-    from vgaifoso_core.run_folder import RunFolder
 
     row = {"iteration": 2, "loss": math.nan, "kl": np.float32("inf"), "returns": [1.5, -math.inf], "ok": 0.25}
     assert json.dumps({"loss": math.nan}) == "{\"loss\": NaN}"  # the default writer: what strict readers refuse
