@@ -15,7 +15,7 @@ import ray
 
 from .embedded import EmbeddedStore
 from .factory import open_store
-from .store import ReplayStore
+from .store import StoreClient
 
 
 @ray.remote(num_cpus=0)
@@ -74,7 +74,7 @@ class PredrawnUniforms:
 
 
 class RemoteStore:
-    """The `ReplayStore` methods the roles use, forwarded to a `ReplayActor`."""
+    """The store client (`store.StoreClient`) the roles use, its calls forwarded to a `ReplayActor`."""
 
     retries = 0  # Ray's calls are not retried: a dead store actor ends the run (vgaifoso_core/faults.py)
 
@@ -126,7 +126,7 @@ class StoreSpec:
     capacity: int
     actor: Any = None
 
-    def open(self) -> ReplayStore | RemoteStore:
+    def open(self) -> StoreClient:
         if self.url is None:
             return RemoteStore(self.actor)
         return open_store(self.url, self.run_id, self.capacity)

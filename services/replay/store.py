@@ -12,7 +12,7 @@ from __future__ import annotations
 import re
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Sequence
-from typing import NamedTuple, TypeVar
+from typing import NamedTuple, Protocol, TypeVar
 
 import numpy as np
 
@@ -199,6 +199,25 @@ class ReplayStore(ABC):
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+class StoreClient(Protocol):
+    """What the roles call on the run's store (rollout workers put, learners' mirrors read): a
+    `ReplayStore` in the process (embedded, Redis), or `actor.RemoteStore` forwarding to the store actor."""
+
+    retries: int
+
+    def put(self, records: Sequence[StepRecord]) -> int: ...
+    def size(self) -> int: ...
+    def __len__(self) -> int: ...
+    def bytes_used(self) -> int: ...
+    def latest_seq(self, worker_id: int) -> int | None: ...
+    @property
+    def rejected_count(self) -> int: ...
+    def sample_keys(self, n: int, rng: np.random.Generator) -> list[Key]: ...
+    def sample_stacks(self, n: int, stack: int, rng: np.random.Generator) -> StackBatch: ...
+    def get_stacks(self, keys: Sequence[Key], stack: int) -> StackBatch: ...
+    def close(self) -> None: ...
 
 
 def check_sample_args(n: int, stack: int) -> None:

@@ -232,3 +232,24 @@ def test_backends_agree_on_samples(redis_server):
     finally:
         remote.clear()
         remote.close()
+
+
+@pytest.mark.parametrize("cls_name", ["EmbeddedStore", "RedisStore", "RemoteStore"])
+def test_every_store_client_offers_the_calls_the_roles_make(cls_name):
+    """Both backends and the store actor's forwarding client define each member of `StoreClient`
+    with the same parameters (checked on the classes: no Ray or Redis needed to read them)."""
+    import inspect
+
+    from services.replay.actor import RemoteStore
+    from services.replay.store import StoreClient
+
+    cls = {"EmbeddedStore": EmbeddedStore, "RedisStore": RedisStore, "RemoteStore": RemoteStore}[cls_name]
+    members = [n for n in vars(StoreClient) if not n.startswith("_") or n == "__len__"]
+    assert {"put", "sample_stacks", "get_stacks", "rejected_count", "close", "__len__"} <= set(members)
+    for name in members + list(StoreClient.__annotations__):
+        assert hasattr(cls, name), name
+        wanted = getattr(StoreClient, name, None)
+        if inspect.isfunction(wanted):
+            assert list(inspect.signature(getattr(cls, name)).parameters) == list(inspect.signature(wanted).parameters), name
+        elif isinstance(wanted, property):
+            assert isinstance(inspect.getattr_static(cls, name), property), name
