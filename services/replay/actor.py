@@ -48,13 +48,15 @@ class ReplayActor:
     def get_stacks(self, keys, stack: int):
         return self.store.get_stacks(keys, stack)
 
-    def sample(self, method: str, n: int, uniforms: np.ndarray, *args: Any) -> Any:
-        """Sampling from uniforms the caller drew: a generator sent over would be a copy whose draws
-        the caller never sees (every call would repeat the same sample), and with the caller's own
-        draws a sample here is the one an in-process store would give."""
-        if method not in ("sample_keys", "sample_stacks"):
-            raise ValueError(f"not a sampling method of the store: {method!r}")
-        return getattr(self.store, method)(n, *args, PredrawnUniforms(uniforms))
+    # Sampling from uniforms the caller drew: a generator sent over would be a copy whose draws the
+    # caller never sees (every call would repeat the same sample), and with the caller's own draws a
+    # sample here is the one an in-process store would give.
+
+    def sample_keys(self, n: int, uniforms: np.ndarray):
+        return self.store.sample_keys(n, PredrawnUniforms(uniforms))
+
+    def sample_stacks(self, n: int, stack: int, uniforms: np.ndarray):
+        return self.store.sample_stacks(n, stack, PredrawnUniforms(uniforms))
 
 
 class PredrawnUniforms:
@@ -100,15 +102,13 @@ class RemoteStore:
     def rejected_count(self) -> int:
         return ray.get(self._handle.rejected.remote())
 
-    def _sample(self, method: str, n: int, rng: np.random.Generator, *args: Any) -> Any:
-        uniforms = rng.random(n)  # what an in-process store draws (`uniform_ranks`), and nothing more
-        return ray.get(self._handle.sample.remote(method, n, uniforms, *args))
+    # The uniforms drawn here are what an in-process store draws (`uniform_ranks`), and nothing more.
 
     def sample_keys(self, n, rng: np.random.Generator):
-        return self._sample("sample_keys", n, rng)
+        return ray.get(self._handle.sample_keys.remote(n, rng.random(n)))
 
     def sample_stacks(self, n, stack, rng: np.random.Generator):
-        return self._sample("sample_stacks", n, rng, stack)
+        return ray.get(self._handle.sample_stacks.remote(n, stack, rng.random(n)))
 
     def get_stacks(self, keys, stack):
         return ray.get(self._handle.get_stacks.remote(list(keys), stack))

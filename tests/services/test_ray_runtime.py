@@ -156,3 +156,26 @@ def test_ray_run_on_the_redis_store(ip_demos, tmp_path, local_ray, redis_server)
     assert len(store) == frames and store.latest_seq(0) is not None and store.latest_seq(1) is not None
     store.clear()
     t.engine.close()
+
+
+@pytest.mark.slow
+def test_the_store_actor_samples_what_an_in_process_store_samples(local_ray):
+    """The same records and the same generator: keys and stacks drawn through the store actor's
+    client equal an in-process store's, and the generators end in the same state."""
+    from replay_helpers import interleaved
+
+    from services.replay import EmbeddedStore
+    from services.replay.actor import RemoteStore, ReplayActor
+
+    local, actor = EmbeddedStore(50, "t"), ReplayActor.remote(50, "t")
+    remote = RemoteStore(actor)
+    records = interleaved("t", 40, workers=3, seed=1)  # more than the capacity: the oldest are evicted
+    assert local.put(records) == remote.put(records) == len(records)
+    a, b = np.random.default_rng(5), np.random.default_rng(5)
+    assert local.sample_keys(16, a) == remote.sample_keys(16, b)
+    mine, theirs = local.sample_stacks(16, 3, a), remote.sample_stacks(16, 3, b)
+    assert mine.keys == theirs.keys
+    np.testing.assert_array_equal(mine.stacks, theirs.stacks)
+    np.testing.assert_array_equal(mine.states, theirs.states)
+    assert a.random() == b.random()
+    assert (len(remote), remote.latest_seq(0), remote.rejected_count) == (len(local), local.latest_seq(0), 0)
