@@ -10,7 +10,6 @@ import os
 from dataclasses import dataclass
 from typing import Any
 
-import numpy as np
 import ray
 
 from .embedded import EmbeddedStore
@@ -48,32 +47,6 @@ class ReplayActor:
     def get_stacks(self, keys, stack: int):
         return self.store.get_stacks(keys, stack)
 
-    # Sampling from uniforms the caller drew: a generator sent over would be a copy whose draws the
-    # caller never sees (every call would repeat the same sample), and with the caller's own draws a
-    # sample here is the one an in-process store would give.
-
-    def sample_keys(self, n: int, uniforms: np.ndarray):
-        return self.store.sample_keys(n, PredrawnUniforms(uniforms))
-
-    def sample_stacks(self, n: int, stack: int, uniforms: np.ndarray):
-        return self.store.sample_stacks(n, stack, PredrawnUniforms(uniforms))
-
-
-class PredrawnUniforms:
-    """Stands in for the caller's generator inside the store actor: `random(n)` first returns the n
-    uniforms the caller drew; any further draw (a redraw) comes from a generator seeded by those
-    uniforms' bits, so the caller's generator advances exactly as with an in-process store."""
-
-    def __init__(self, uniforms: np.ndarray):
-        self._first: np.ndarray | None = np.asarray(uniforms, dtype=np.float64)
-        self._rest = np.random.default_rng(self._first.view(np.uint64))
-
-    def random(self, size: int | None = None):
-        first, self._first = self._first, None
-        if first is not None and size == len(first):
-            return first
-        return self._rest.random(size)
-
 
 class RemoteStore:
     """The store client (`store.StoreClient`) the roles use, its calls forwarded to a `ReplayActor`."""
@@ -89,9 +62,6 @@ class RemoteStore:
     def size(self) -> int:
         return ray.get(self._handle.size.remote())
 
-    def __len__(self) -> int:
-        return self.size()
-
     def bytes_used(self) -> int:
         return ray.get(self._handle.bytes_used.remote())
 
@@ -101,14 +71,6 @@ class RemoteStore:
     @property
     def rejected_count(self) -> int:
         return ray.get(self._handle.rejected.remote())
-
-    # The uniforms drawn here are what an in-process store draws (`uniform_ranks`), and nothing more.
-
-    def sample_keys(self, n, rng: np.random.Generator):
-        return ray.get(self._handle.sample_keys.remote(n, rng.random(n)))
-
-    def sample_stacks(self, n, stack, rng: np.random.Generator):
-        return ray.get(self._handle.sample_stacks.remote(n, stack, rng.random(n)))
 
     def get_stacks(self, keys, stack):
         return ray.get(self._handle.get_stacks.remote(list(keys), stack))

@@ -159,23 +159,23 @@ def test_ray_run_on_the_redis_store(ip_demos, tmp_path, local_ray, redis_server)
 
 
 @pytest.mark.slow
-def test_the_store_actor_samples_what_an_in_process_store_samples(local_ray):
-    """The same records and the same generator: keys and stacks drawn through the store actor's
-    client equal an in-process store's, and the generators end in the same state."""
+def test_the_store_actor_answers_as_an_in_process_store(local_ray):
+    """The same records put through the store actor's client and into an in-process store: the same
+    counts, seqs, sizes and stacks, the evicted keys left out of both."""
     from replay_helpers import interleaved
 
     from services.replay import EmbeddedStore
     from services.replay.actor import RemoteStore, ReplayActor
 
-    local, actor = EmbeddedStore(50, "t"), ReplayActor.remote(50, "t")
-    remote = RemoteStore(actor)
-    records = interleaved("t", 40, workers=3, seed=1)  # more than the capacity: the oldest are evicted
+    local, remote = EmbeddedStore(50, "t"), RemoteStore(ReplayActor.remote(50, "t"))
+    records = interleaved("t", 120, workers=3, seed=1)  # more records than the capacity: the oldest go
     assert local.put(records) == remote.put(records) == len(records)
-    a, b = np.random.default_rng(5), np.random.default_rng(5)
-    assert local.sample_keys(16, a) == remote.sample_keys(16, b)
-    mine, theirs = local.sample_stacks(16, 3, a), remote.sample_stacks(16, 3, b)
-    assert mine.keys == theirs.keys
-    np.testing.assert_array_equal(mine.stacks, theirs.stacks)
-    np.testing.assert_array_equal(mine.states, theirs.states)
-    assert a.random() == b.random()
-    assert (len(remote), remote.latest_seq(0), remote.rejected_count) == (len(local), local.latest_seq(0), 0)
+    assert remote.put(records[-5:]) == 0  # re-sent: duplicates are skipped there as here
+    assert (remote.size(), remote.bytes_used(), remote.rejected_count) == (local.size(), local.bytes_used(), 0) \
+        and remote.size() == 50
+    assert [remote.latest_seq(w) for w in range(4)] == [local.latest_seq(w) for w in range(4)] != [None] * 4
+    keys = [r.key for r in records[::7]]
+    mine, theirs = local.get_stacks(keys, 3), remote.get_stacks(keys, 3)
+    assert theirs.keys == mine.keys and 0 < len(mine.keys) < len(keys)
+    np.testing.assert_array_equal(theirs.stacks, mine.stacks)
+    np.testing.assert_array_equal(theirs.states, mine.states)

@@ -244,8 +244,8 @@ def test_every_store_client_offers_the_calls_the_roles_make(cls_name):
     from services.replay.store import StoreClient
 
     cls = {"EmbeddedStore": EmbeddedStore, "RedisStore": RedisStore, "RemoteStore": RemoteStore}[cls_name]
-    members = [n for n in vars(StoreClient) if not n.startswith("_") or n == "__len__"]
-    assert {"put", "sample_stacks", "get_stacks", "rejected_count", "close", "__len__"} <= set(members)
+    members = [n for n in vars(StoreClient) if not n.startswith("_")]
+    assert {"put", "latest_seq", "get_stacks", "rejected_count", "close"} <= set(members)
     for name in members + list(StoreClient.__annotations__):
         assert hasattr(cls, name), name
         wanted = getattr(StoreClient, name, None)
