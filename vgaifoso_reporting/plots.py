@@ -22,7 +22,8 @@ def plot_learning_curve(run_dir: Path, title: str) -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    rows = [r for r in RunFolder(run_dir).metrics_rows() if "normalized_return" in r]
+    all_rows = RunFolder(run_dir).metrics_rows()
+    rows = [r for r in all_rows if "normalized_return" in r]
     fig, (ax_norm, ax_obs) = plt.subplots(1, 2, figsize=(10, 3.6))
     steps = [r["env_steps"] for r in rows]
     ax_norm.plot(steps, [r["normalized_return"] for r in rows], marker=".", label="imitator (deterministic)")
@@ -32,7 +33,7 @@ def plot_learning_curve(run_dir: Path, title: str) -> Path:
     ax_norm.set_ylabel("normalized return")
     ax_norm.set_title(title)
     ax_norm.legend(loc="lower right", fontsize=8)
-    obs_rows = [r for r in RunFolder(run_dir).metrics_rows() if "observer_l2_error_expert" in r]
+    obs_rows = [r for r in all_rows if "observer_l2_error_expert" in r]
     if obs_rows:
         ax_obs.plot([r["iteration"] for r in obs_rows], [r["observer_l2_error_expert"] for r in obs_rows], label="expert (held out)")
         ax_obs.plot([r["iteration"] for r in obs_rows], [r["observer_l2_error_imitator"] for r in obs_rows], label="imitator")

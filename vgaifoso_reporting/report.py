@@ -157,11 +157,11 @@ class RunRecord:
 def load_run(run_dir: Path) -> RunRecord:
     """One run folder; raises ValueError with the reason when it cannot be read."""
     run_dir = Path(run_dir)
+    folder = RunFolder(run_dir)
     try:
-        cfg = config_mod.load_toml(run_dir / CONFIG_FILE)
+        cfg = config_mod.load_toml(folder.config)
     except ConfigError as exc:
         raise ValueError(f"its {CONFIG_FILE} does not load ({exc})") from None
-    folder = RunFolder(run_dir)
     try:
         return RunRecord(run_dir, cfg, tuple(folder.metrics_rows()), folder.read_summary())
     except (OSError, ValueError) as exc:
