@@ -189,9 +189,10 @@ class ObserverRole:
                 if ocfg.feature_alignment > 0:  # unlabeled expert frames: their features, never their states
                     expert = self.demo.channel_stacks(rng.integers(0, self.demo.num_frames, ocfg.batch_size), self.stack)
                 losses.append(self.observer.train_step(frames, self.replay.states(idx), self.generator, expert))
-                alignment.append(self.observer.last_alignment_loss)
+                if expert is not None:
+                    alignment.append(self.observer.last_alignment_loss)
             out = {"loss": float(np.mean(losses))}
-            if ocfg.feature_alignment > 0:
+            if alignment:
                 out["alignment_loss"] = float(np.mean(alignment))
             return out
 

@@ -83,8 +83,7 @@ class StateObserver:
             rates = torch.ones(len(x), self.heads)
             resample = torch.poisson(rates, generator=generator).to(self.device)
         features = self.net.encoder(x)
-        heads = self.net.head(features).view(len(x), self.heads, self.state_dim)
-        loss = ensemble_observer_loss(heads, target, resample)
+        loss = ensemble_observer_loss(self._heads_on(features), target, resample)
         if expert_frames is not None:
             expert = random_shift(self._expert_input(expert_frames), self.cfg.augment_shift, generator)
             alignment = coral_loss(features, self.net.encoder(expert))
@@ -99,8 +98,12 @@ class StateObserver:
         return loss.item()
 
     def _heads(self, x: torch.Tensor) -> torch.Tensor:
-        """[B, heads, state_dim] normalized predictions."""
-        return self.net(x).view(len(x), self.heads, self.state_dim)
+        """[B, heads, state_dim] normalized predictions for frames."""
+        return self._heads_on(self.net.encoder(x))
+
+    def _heads_on(self, features: torch.Tensor) -> torch.Tensor:
+        """[B, heads, state_dim] normalized predictions from the encoder's features."""
+        return self.net.head(features).view(len(features), self.heads, self.state_dim)
 
     @torch.no_grad()
     def read(self, frames: np.ndarray, chunk: int = INFERENCE_CHUNK) -> ObserverReading:
