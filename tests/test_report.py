@@ -412,6 +412,15 @@ def test_an_overview_cell_is_the_default_at_ten_demos_with_the_largest_budget():
     rows = [table_row(s, 0.95) for s in group_runs(short + long + variant + few_demos)]
     cell = pick_cells(rows)[("Swimmer-v5", "gaifo")]
     assert [r.config.total_steps for r in cell.series.runs] == [1_000_000, 1_000_000]
+    # Runs stopped at the target, at a larger budget and with more seeds, do not displace runs that ran
+    # their budget: a stopped run's final is its first evaluation above the target.
+    stopped = [run(s, 3_000_000, 1.0) for s in range(4)]
+    for r in stopped:
+        r.summary["stopped_early"] = True
+    rows = [table_row(s, 0.95) for s in group_runs(short + long + stopped)]
+    assert [r.config.total_steps for r in pick_cells(rows)[("Swimmer-v5", "gaifo")].series.runs] == [1_000_000] * 2
+    alone = pick_cells([table_row(s, 0.95) for s in group_runs(stopped)])[("Swimmer-v5", "gaifo")]
+    assert "stopped at the target 4/4" in cell_text(alone, "Swimmer-v5", "gaifo")
     half = T975[1] * np.std([0.9, 0.7], ddof=1) / math.sqrt(2)
     assert cell_text(cell, "Swimmer-v5", "gaifo") == f"0.800 [{0.8 - half:.3f}, {0.8 + half:.3f}] · 2 seeds · 1M (poster 0.97)"
     assert cell_text(None, "Swimmer-v5", "control-constant") == "no archived run"

@@ -3,9 +3,9 @@ report archives alone.
 
     vgaifoso report docs/results --overview --out docs/results
 
-Each cell is one report's default config at the poster's demo count (10), from the report with the largest
-step budget for it (then the most held-out finals, then the most seeds; runs of different reports are never
-pooled): its held-out final (mean, 95% interval), seeds and budget, and the
+Each cell is one report's default config at the poster's demo count (10), from the report whose runs all
+ran their budget (none stopped at a target), then with the largest step budget for it, then the most held-out
+finals, then the most seeds (runs of different reports are never pooled): its held-out final (mean, 95% interval), seeds and budget, and the
 poster's number beside it. Variants and other demo counts stay in their own reports, linked per row.
 """
 
@@ -35,10 +35,11 @@ def _budget(steps: int) -> str:
     return f"{steps / 1e6:g}M" if steps >= 1_000_000 else f"{steps / 1e3:g}k"
 
 
-def _rank(row: TableRow) -> tuple[int, int, int]:
-    """The largest budget, then the most held-out finals, then the most runs."""
+def _rank(row: TableRow) -> tuple[bool, int, int, int]:
+    """No run stopped at a target (a stopped run's final is the first evaluation above the target, a
+    maximum by construction), then the largest budget, then the most held-out finals, then the most runs."""
     n = len(row.series.runs)
-    return max(row.series.budgets), n - row.not_held_out, n
+    return row.stopped == 0, max(row.series.budgets), n - row.not_held_out, n
 
 
 def pick_cells(rows: Sequence[TableRow]) -> dict[tuple[str, str], TableRow]:
@@ -86,7 +87,8 @@ def overview_markdown(rows: dict[str, list[TableRow]]) -> str:
         "",
         "Drawn by `vgaifoso report THIS_FOLDER --overview --out THIS_FOLDER` from the report archives "
         f"(`*/{ARCHIVE_DIR}/`) committed beside this file, and nothing else. Each cell: the default config with "
-        f"{PAPER_NUM_DEMOS} video demos at the largest step budget an archive holds, its held-out final normalized "
+        f"{PAPER_NUM_DEMOS} video demos, from runs that ran their whole budget where an archive holds such, at the "
+        "largest step budget, its held-out final normalized "
         "return (0 = uniform random actions, 1 = the demonstrations; mean and 95% Student-t interval over seeds), the "
         "seeds and the budget. ‡k: k runs predate the held-out final evaluation, and their last periodic evaluation "
         "stands in; *stopped at the target*: runs that ended at their first evaluation at or above 0.95, so short of "
