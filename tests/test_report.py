@@ -379,7 +379,7 @@ def test_a_reports_archive_under_docs_is_not_ignored_by_git():
     repo = Path(__file__).resolve().parents[1]
     if subprocess.run(["git", "-C", str(repo), "rev-parse"], capture_output=True).returncode != 0:
         pytest.skip("not a git checkout")
-    archived = f"docs/results/swimmer/{ARCHIVE_DIR}/Swimmer-v5/gaifo-n10-s0-0123456789/metrics.jsonl"
+    archived = f"docs/results/swimmer_1m/{ARCHIVE_DIR}/Swimmer-v5/gaifo-n10-s0-0123456789/metrics.jsonl"
     check = subprocess.run(["git", "-C", str(repo), "check-ignore", archived, "runs/sweeps/x/metrics.jsonl"],
                            capture_output=True, text=True)
     assert check.stdout.split() == ["runs/sweeps/x/metrics.jsonl"], check.stderr  # the archive is not ignored

@@ -248,8 +248,8 @@ def resumed_engine(args: argparse.Namespace) -> str | None:
 
 def budget_extension_warning(old: TrainConfig, new: TrainConfig, iteration: int) -> str:
     """What a larger budget does to PPO's annealed learning rate at the resume point. On
-    InvertedDoublePendulum both runs trained on this way fell from 0.4-0.8 to 0.01 within 25
-    iterations of the jump (docs/results/inverted_double_pendulum/notes.md)."""
+    InvertedDoublePendulum the runs trained on this way collapsed within a few dozen iterations of
+    the jump, as the rate jumped back up (a retired report, docs/results/retired.md)."""
     from vgaifoso_core.ppo import annealed_learning_rate
 
     base = old.ppo.learning_rate

@@ -6,7 +6,7 @@ a report's figures cannot be redrawn, not even to add one more seed. So `vgaifos
 (about 70 KB for a 1M-step run) and its seconds per phase (`phase_times.PHASES_FILE`). That folder is a
 set of run folders like any other:
 
-    vgaifoso report docs/results/swimmer/runs runs/sweeps/new --out docs/results/swimmer
+    vgaifoso report docs/results/swimmer_1m/runs runs/sweeps/new --out docs/results/swimmer_1m
 
 redraws the report with the new runs added. A run given twice (its copy and its own folder) counts
 once: the copy with more rows is kept. A report never drops archived runs it was not given unless
