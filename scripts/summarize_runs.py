@@ -1,48 +1,65 @@
-"""A Markdown table of run folders: steps and wall time to a normalized-return target, per algorithm.
+"""A Markdown table of run folders, one row per run: what a report's notes quote per seed.
 
-    python scripts/summarize_runs.py [--target 0.95] RUN_DIR [RUN_DIR ...]
+    python scripts/summarize_runs.py [--target 0.95] [--last 20] RUN_DIR_OR_ROOT [...]
+
+Per run: its held-out final (normalized, and its return), the mean of its last 5 periodic evaluations,
+its best evaluation and where, the env steps to the target, the observer's L2 error on the expert's states
+and D's accuracy averaged over its last iterations, and its wall time. Folders are read as `vgaifoso
+report` reads them (report archives included), so the figures are the report's.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
-from collections import defaultdict
-from pathlib import Path
+import math
 
 import numpy as np
 
+from vgaifoso_reporting.report import RunRecord, find_runs
 
-def first_reaching(run: Path, target: float) -> tuple[int | None, float | None, float]:
-    """(env steps, wall seconds) of the first evaluation at or above target, and the best normalized return."""
-    rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines() if line.strip()]
-    best = max((r["normalized_return"] for r in rows if "normalized_return" in r), default=float("nan"))
-    for r in rows:
-        if r.get("normalized_return", -1e9) >= target:
-            return r["env_steps"], r["wall_time_s"], best
-    return None, None, best
+
+def _mean_last(run: RunRecord, key: str, n: int) -> float:
+    values = [float(r[key]) for r in run.rows if key in r][-n:]
+    return float(np.nanmean(values)) if values else math.nan
+
+
+def _fmt(x: float | None, spec: str = ".3f") -> str:
+    return "-" if x is None or (isinstance(x, float) and math.isnan(x)) else format(x, spec)
+
+
+def run_row(run: RunRecord, target: float, last: int) -> list[str]:
+    """The table's cells for one run."""
+    evals = run.evals
+    best = max(evals, key=lambda r: r["normalized_return"]) if evals else None
+    final = _fmt(run.final_normalized) + ("" if run.held_out is not None else " (last periodic)")
+    steps = run.steps_to(target)
+    return [
+        run.env, run.algo, str(run.num_demos), str(run.seed), final, _fmt(run.final_return, ".0f"),
+        _fmt(run.last_mean_normalized(5)),
+        f"{best['normalized_return']:.3f} ({best['env_steps'] / 1e3:.0f}k)" if best else "-",
+        f"{steps:,}" if steps is not None else "not reached",
+        _fmt(_mean_last(run, "observer_l2_error_expert", last), ".2f"),
+        _fmt(_mean_last(run, "discriminator_accuracy", last), ".2f"),
+        f"{run.env_steps:,}", _fmt(run.wall_time_s / 60, ".1f") + " min" + ("" if run.complete else " (running)"),
+    ]
 
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("runs", nargs="+", type=Path)
-    p.add_argument("--target", type=float, default=0.95)
+    p.add_argument("runs", nargs="+", help="run folders, or folders to find them below")
+    p.add_argument("--target", type=float, default=0.95, help="normalized return for the steps column")
+    p.add_argument("--last", type=int, default=20, help="iterations the observer and D columns average over")
     args = p.parse_args()
-    groups: dict[tuple[str, str], list[tuple[int, int | None, float | None, float, int]]] = defaultdict(list)
-    for run in args.runs:
-        summary = json.loads((run / "summary.json").read_text())
-        steps, wall, best = first_reaching(run, args.target)
-        groups[(summary["algo"], summary["env"])].append((summary["seed"], steps, wall, best, summary["env_steps"]))
-    print(f"| algo | env | seeds | env steps to >= {args.target} (each seed) | wall s to it (each seed) | mean steps | best normalized (each seed) |")
-    print("|---|---|---|---|---|---|---|")
-    for (algo, env), rows in sorted(groups.items()):
-        rows.sort()
-        steps = [s if s is not None else f"not in {n}" for _, s, _, _, n in rows]
-        walls = [f"{w:.0f}" if w is not None else "-" for _, _, w, _, _ in rows]
-        reached = [s for _, s, _, _, _ in rows if s is not None]
-        mean = f"{np.mean(reached):.0f}" if len(reached) == len(rows) else "-"
-        bests = [f"{b:.3f}" for *_, b, _ in rows]
-        print(f"| {algo} | {env} | {len(rows)} | {', '.join(map(str, steps))} | {', '.join(walls)} | {mean} | {', '.join(bests)} |")
+    records, notes = find_runs(args.runs)
+    for note in notes:
+        print(f"<!-- {note} -->")
+    header = ["env", "algo", "demos", "seed", "held-out final", "its return", "last 5", "best (at)",
+              f"env steps to {args.target}", f"observer L2 on the expert, last {args.last} it.",
+              f"D accuracy, last {args.last} it.", "env steps", "wall time"]
+    print("| " + " | ".join(header) + " |")
+    print("|" + "---|" * len(header))
+    for run in sorted(records, key=lambda r: (r.env, r.algo, r.num_demos, r.seed, str(r.path))):
+        print("| " + " | ".join(run_row(run, args.target, args.last)) + " |")
 
 
 if __name__ == "__main__":
