@@ -244,9 +244,12 @@ def test_the_shipped_specs_load_and_plan():
     ("swimmer_alignment", lambda c: c.observer.feature_alignment == 1000.0 and c.env.id == "Swimmer-v5"
      and c.total_steps == 300_000),
     ("swimmer_confidence", lambda c: c.observer.ensemble_heads == 5 and c.observer.expert_confidence == 1.0),
-    # the state-only rows: GAIfO and the constant control, 5 seeds on HalfCheetah and Hopper at 300k
+    # the state-only rows: GAIfO and the constant control, 5 seeds on HalfCheetah, Hopper and Walker2d at 300k
     ("state_only_rows", lambda c: c.algo in ("gaifo", "control-constant") and c.total_steps == 300_000
-     and c.env.id in ("HalfCheetah-v5", "Hopper-v5")),
+     and c.env.id in ("HalfCheetah-v5", "Hopper-v5", "Walker2d-v5")),
+    # the pendulum rows: every run to its budget (no early stop), 100k on InvertedPendulum, 300k on the double
+    ("pendulum_rows", lambda c: c.stop_at_normalized_return == 0.0
+     and c.total_steps == {"InvertedPendulum-v5": 100_000, "InvertedDoublePendulum-v5": 300_000}[c.env.id]),
     # the demo-count sweep beside swimmer_300k: only num_demos differs from it
     ("swimmer_300k_demo_count", lambda c: c.num_demos != 10 and c == dataclasses.replace(
         config_mod.load_toml(REPO_ROOT / "configs" / "swimmer.toml"), seed=c.seed, total_steps=300_000, num_demos=c.num_demos)),
