@@ -4,9 +4,9 @@ report archives alone.
     vgaifoso report docs/results --overview --out docs/results
 
 Each cell is one report's default config at the poster's demo count (10), from the report whose runs all
-ran their budget (none stopped at a target), then with the largest step budget for it, then the most held-out
-finals, then the most seeds (runs of different reports are never pooled): its held-out final (mean, 95% interval), seeds and budget, and the
-poster's number beside it. Variants and other demo counts stay in their own reports, linked per row.
+ran their budget (none stopped at a target), then with the largest step budget for it, then the most
+held-out finals, then the most seeds (runs of different reports are never pooled): its held-out final
+(mean, 95% interval), seeds and budget, and the poster's number beside it. Variants and other demo counts stay in their own reports, linked per row.
 """
 
 from __future__ import annotations
