@@ -34,6 +34,7 @@ from pathlib import Path
 from vgaifoso_core import config as config_mod
 from vgaifoso_core import inputs
 from vgaifoso_core.config import CPUS_ENV
+from vgaifoso_core.evaluation import reported_score
 from vgaifoso_experiments.run_lock import busy_message
 
 from .commands import train_command
@@ -162,17 +163,18 @@ def _alive(pid: int) -> bool:
     return True
 
 
-def _summary_numbers(run_dir: Path) -> tuple[float | None, float]:
-    """(normalized return, wall seconds) from a run's summary.json; None / NaN where it lacks them."""
+def _summary_numbers(run_dir: Path) -> tuple[float | None, float, str]:
+    """(reported normalized return, wall seconds, what the return is: `evaluation.reported_score`) from a
+    run's summary.json; None / NaN where it lacks them."""
     try:
         summary = RunFolder(run_dir).read_summary()
     except (OSError, ValueError):
-        return None, math.nan
+        return None, math.nan, "normalized return"
     if summary is None:
-        return None, math.nan
-    norm, wall = summary.get("normalized_return"), summary.get("wall_time_s")
-    return (float(norm) if isinstance(norm, (int, float)) and math.isfinite(norm) else None,
-            float(wall) if isinstance(wall, (int, float)) else math.nan)
+        return None, math.nan, "normalized return"
+    norm, what = reported_score(summary)
+    wall = summary.get("wall_time_s")
+    return norm, float(wall) if isinstance(wall, (int, float)) else math.nan, what
 
 
 def prepare(jobs: Sequence[Job], log: Callable[[str], None]) -> None:
@@ -298,7 +300,8 @@ def run_on_ray(jobs: Sequence[Job], on_start: Callable[[Job], None], on_finish: 
 
 
 def _table(jobs: Sequence[Job]) -> list[str]:
-    lines = ["| run | was | outcome | wall time | normalized return |", "|---|---|---|---|---|"]
+    lines = ["| run | was | outcome | wall time | normalized return (held-out final where recorded) |",
+             "|---|---|---|---|---|"]
     for job in jobs:
         wall = "-" if math.isnan(job.wall_s) else f"{job.wall_s:.0f} s"
         norm = "-" if job.normalized_return is None else f"{job.normalized_return:.3f}"
@@ -329,9 +332,9 @@ def run_sweep(spec: SweepSpec, serial: bool = False, address: str | None = None,
     for job in jobs:
         if job.run.status is RunStatus.COMPLETE:
             job.outcome = "skipped"
-            job.normalized_return, job.wall_s = _summary_numbers(job.run.run_dir)
+            job.normalized_return, job.wall_s, what = _summary_numbers(job.run.run_dir)
             norm = "-" if job.normalized_return is None else f"{job.normalized_return:.3f}"
-            log(f"{tag(job)} skipped  {job.run.name}: complete (normalized return {norm}, "
+            log(f"{tag(job)} skipped  {job.run.name}: complete ({what} {norm}, "
                 f"trained {job.wall_s:.0f} s)")
         elif job.run.status is RunStatus.RUNNING:
             job.outcome = "left to its other process"
@@ -350,9 +353,9 @@ def run_sweep(spec: SweepSpec, serial: bool = False, address: str | None = None,
         finished = result.get("rc") == 0 and RunFolder(job.run.run_dir).summary.is_file()
         if finished:
             job.outcome = "resumed" if job.run.status is RunStatus.INTERRUPTED else "done"
-            job.normalized_return = _summary_numbers(job.run.run_dir)[0]
+            job.normalized_return, _, what = _summary_numbers(job.run.run_dir)
             norm = "-" if job.normalized_return is None else f"{job.normalized_return:.3f}"
-            log(f"{tag(job)} finished {job.run.name} in {job.wall_s:.0f} s: normalized return {norm}")
+            log(f"{tag(job)} finished {job.run.name} in {job.wall_s:.0f} s: {what} {norm}")
         else:
             job.outcome = "failed"
             job.error = result.get("error") or f"exit status {result.get('rc')}"

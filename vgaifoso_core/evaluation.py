@@ -7,6 +7,7 @@ never trained on it.
 from __future__ import annotations
 
 import json
+import math
 from collections.abc import Callable
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -52,6 +53,18 @@ run's seed plus small offsets and the periodic evaluations 100_000 + iteration +
 or periodic-evaluation episode starts where a held-out one does; every run meets the same held-out starts."""
 
 FINAL_EVAL_KEY = "final_eval"  # summary.json: the held-out final evaluation (`held_out_summary`)
+
+
+def reported_score(summary: dict) -> tuple[float | None, str]:
+    """(normalized return, what it is) of a finished run's summary.json: its held-out final where it has
+    one, else its last periodic evaluation (runs made before the held-out one existed), named as such so
+    that no message passes the one off as the other."""
+    final = summary.get(FINAL_EVAL_KEY)
+    value, what = ((final.get("normalized_return"), "held-out final") if isinstance(final, dict)
+                   else (summary.get("normalized_return"), "last evaluation"))
+    if isinstance(value, (int, float)) and math.isfinite(value):
+        return float(value), what
+    return None, what
 
 
 def held_out_evaluation(act: ActFn, env_cfg: EnvConfig, episodes: int) -> EvalResult:

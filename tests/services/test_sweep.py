@@ -61,7 +61,9 @@ num_demos = [5]     # the demo file holds 3: this run fails
     summary = json.loads((run_dir / "summary.json").read_text())
     assert (summary["algo"], summary["seed"], summary["num_demos"], summary["iterations"]) == ("control-constant", 0, 3, 2)
     assert config_mod.load_toml(run_dir / SWEEP_CONFIG_FILE) == config_mod.load_toml(run_dir / "config.toml")
-    assert f"finished {IP}/control-constant/demos3/seed0" in out
+    # The score a sweep prints is the run's held-out final, named as such, not its last periodic evaluation.
+    assert (f"finished {IP}/control-constant/demos3/seed0 in" in out
+            and f"held-out final {summary['final_eval']['normalized_return']:.3f}" in out)
     assert f"| {IP}/control-constant/demos3/seed0 | new | done |" in out
     failed_log = root / "gaifo" / "demos5" / "seed0" / "train.log"
     assert f"FAILED   {IP}/gaifo/demos5/seed0" in out and f"log: {failed_log}" in out

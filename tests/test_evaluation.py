@@ -1,0 +1,13 @@
+"""vgaifoso_core/evaluation.py: what a finished run reports as its score."""
+
+from __future__ import annotations
+
+
+def test_the_reported_score_is_the_held_out_final_and_says_which_it_is():
+    """Messages print `reported_score`: the held-out final where the summary has one, else the last
+    periodic evaluation under that name; a non-finite score is no score."""
+    from vgaifoso_core.evaluation import FINAL_EVAL_KEY, reported_score
+
+    assert reported_score({"normalized_return": 0.606, FINAL_EVAL_KEY: {"normalized_return": 0.304}}) == (0.304, "held-out final")
+    assert reported_score({"normalized_return": 0.606}) == (0.606, "last evaluation")
+    assert reported_score({FINAL_EVAL_KEY: {"normalized_return": float("nan")}}) == (None, "held-out final")
