@@ -109,6 +109,10 @@ class Job:
     error: str = ""
 
     @property
+    def score_text(self) -> str:
+        return "-" if self.normalized_return is None else f"{self.normalized_return:.3f}"
+
+    @property
     def log(self) -> Path:
         return RunFolder(self.run.run_dir).log
 
@@ -304,8 +308,7 @@ def _table(jobs: Sequence[Job]) -> list[str]:
              "|---|---|---|---|---|"]
     for job in jobs:
         wall = "-" if math.isnan(job.wall_s) else f"{job.wall_s:.0f} s"
-        norm = "-" if job.normalized_return is None else f"{job.normalized_return:.3f}"
-        lines.append(f"| {job.run.name} | {job.run.status.value} | {job.outcome} | {wall} | {norm} |")
+        lines.append(f"| {job.run.name} | {job.run.status.value} | {job.outcome} | {wall} | {job.score_text} |")
     return lines
 
 
@@ -333,8 +336,7 @@ def run_sweep(spec: SweepSpec, serial: bool = False, address: str | None = None,
         if job.run.status is RunStatus.COMPLETE:
             job.outcome = "skipped"
             job.normalized_return, job.wall_s, what = _summary_numbers(job.run.run_dir)
-            norm = "-" if job.normalized_return is None else f"{job.normalized_return:.3f}"
-            log(f"{tag(job)} skipped  {job.run.name}: complete ({what} {norm}, "
+            log(f"{tag(job)} skipped  {job.run.name}: complete ({what} {job.score_text}, "
                 f"trained {job.wall_s:.0f} s)")
         elif job.run.status is RunStatus.RUNNING:
             job.outcome = "left to its other process"
@@ -354,8 +356,7 @@ def run_sweep(spec: SweepSpec, serial: bool = False, address: str | None = None,
         if finished:
             job.outcome = "resumed" if job.run.status is RunStatus.INTERRUPTED else "done"
             job.normalized_return, _, what = _summary_numbers(job.run.run_dir)
-            norm = "-" if job.normalized_return is None else f"{job.normalized_return:.3f}"
-            log(f"{tag(job)} finished {job.run.name} in {job.wall_s:.0f} s: {what} {norm}")
+            log(f"{tag(job)} finished {job.run.name} in {job.wall_s:.0f} s: {what} {job.score_text}")
         else:
             job.outcome = "failed"
             job.error = result.get("error") or f"exit status {result.get('rc')}"
