@@ -235,6 +235,8 @@ def test_the_shipped_specs_load_and_plan():
     ("hopper_gaifo_gradient_penalty", lambda c: c.discriminator.gradient_penalty == 10.0 and c.algo == "gaifo"),
     ("walker2d_gaifo_gradient_penalty", lambda c: c.discriminator.gradient_penalty == 10.0 and c.algo == "gaifo"
      and c.env.id == "Walker2d-v5" and c.total_steps == 300_000),
+    ("walker2d_gaifo_gradient_penalty_1m", lambda c: c.discriminator.gradient_penalty == 10.0 and c.algo == "gaifo"
+     and c.env.id == "Walker2d-v5" and c.total_steps == 1_000_000),
     ("hopper_init_log_std", lambda c: c.ppo.init_log_std == -0.5 and c.env.id == "Hopper-v5"),
     ("swimmer_init_log_std", lambda c: c.ppo.init_log_std == -0.5 and c.env.id == "Swimmer-v5"),
     ("idp_vgaifoso_gradient_penalty_1m", lambda c: c.discriminator.gradient_penalty == 10.0 and c.total_steps == 1_000_000),
