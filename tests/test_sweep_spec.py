@@ -248,9 +248,10 @@ def test_the_shipped_specs_load_and_plan():
     ("swimmer_alignment", lambda c: c.observer.feature_alignment == 1000.0 and c.env.id == "Swimmer-v5"
      and c.total_steps == 300_000),
     ("swimmer_confidence", lambda c: c.observer.ensemble_heads == 5 and c.observer.expert_confidence == 1.0),
-    # the state-only rows: GAIfO and the constant control, 5 seeds on HalfCheetah, Hopper and Walker2d at 300k
+    # the state-only rows: GAIfO and the constant control, 5 seeds on four tasks at 300k
     ("state_only_rows", lambda c: c.algo in ("gaifo", "control-constant") and c.total_steps == 300_000
-     and c.env.id in ("HalfCheetah-v5", "Hopper-v5", "Walker2d-v5")),
+     and c.env.id in ("HalfCheetah-v5", "Hopper-v5", "Walker2d-v5", "Swimmer-v5")
+     and (c.ppo.gamma == 0.9999) == (c.env.id == "Swimmer-v5")),
     # the pendulum rows: every run to its budget (no early stop), 100k on InvertedPendulum, 300k on the double
     ("pendulum_rows", lambda c: c.stop_at_normalized_return == 0.0
      and c.total_steps == {"InvertedPendulum-v5": 100_000, "InvertedDoublePendulum-v5": 300_000}[c.env.id]),
