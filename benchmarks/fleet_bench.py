@@ -124,7 +124,7 @@ class Fleet:
         import ray
 
         from services.actors import RolloutWorkerActor, runtime_env
-        from services.replay.actor import ReplayActor, StoreSpec
+        from services.replay.actor import start_replay_actor
 
         self.ray = ray
         system = {} if niceness is None else {"worker_niceness": niceness}
@@ -133,12 +133,13 @@ class Fleet:
         self.cfg = cfg
         run_id = uuid.uuid4().hex[:12]
         capacity = 3 * workers * cfg.batch_steps  # later rounds evict, as in a long run
-        self.store = StoreSpec(None, run_id, capacity, ReplayActor.remote(capacity, run_id))
+        self.store_actor, self.store = start_replay_actor(capacity, run_id)
         self.workers = [RolloutWorkerActor.options(num_cpus=1).remote(i, cfg, self.store, run_id, seed + 1000 * i)
                         for i in range(workers)]
         state_dim, action_dim = ray.get(self.workers[0].spaces.remote())
         self.weights = Policy(state_dim, action_dim, cfg.ppo).weights()
         self.version = 0
+        self.records_written = 0  # by every worker in every round, warm-up included
         self.render_share = 0.0
         self.worker_pids = ray.get([w.pid.remote() for w in self.workers])
         self.worker_niceness = os.getpriority(os.PRIO_PROCESS, self.worker_pids[0])
@@ -159,6 +160,7 @@ class Fleet:
         steps = sum(p.states.shape[0] * p.states.shape[1] for p in parts)
         assert all(p.policy_version == self.version for p in parts), "a worker acted with stale weights"
         assert all(p.records_written >= p.states.shape[0] * p.states.shape[1] for p in parts), "records went missing"
+        self.records_written += sum(p.records_written for p in parts)
         self.render_share = statistics.mean(p.render_seconds for p in parts) / elapsed
         self.render_ms = 1000 * sum(p.render_seconds for p in parts) / sum(p.frames_rendered for p in parts)
         return steps, elapsed, cpu
@@ -170,10 +172,10 @@ class Fleet:
         return steps / sum(s for _, s, _ in timed), steps / sum(c for _, _, c in timed)
 
     def store_size(self) -> int:
-        return self.ray.get(self.store.actor.call.remote("size"))
+        return self.ray.get(self.store_actor.size.remote())
 
     def close(self) -> None:
-        for actor in [*self.workers, self.store.actor]:
+        for actor in [*self.workers, self.store_actor]:
             self.ray.kill(actor)
         self.ray.shutdown()
 
@@ -281,7 +283,7 @@ def main(argv: list[str] | None = None) -> dict:
             runs["fleet_render_ms"].append(fleet.render_ms)
             runs["bare_parallel"].append(parallel_bare_rate(args.workers, args.env, args.size, args.bare_steps,
                                                             args.seed))
-        store_size = fleet.store_size()
+        store_size, records_written = fleet.store_size(), fleet.records_written
     finally:
         fleet.close()
     shares = local.shares()
@@ -304,6 +306,7 @@ def main(argv: list[str] | None = None) -> dict:
         "bare_parallel_steps_per_s": round(med["bare_parallel"], 1),
         "fleet_render_share": round(med["fleet_render_share"], 3),
         "fleet_render_ms_per_frame": round(med["fleet_render_ms"], 2), "store_records": store_size,
+        "records_written": records_written,
         "runs": {k: [round(x, 3) for x in v] for k, v in runs.items()},
         "worker_niceness": fleet.worker_niceness, "bare_niceness": os.nice(0),
         "cpu_count": os.cpu_count(), "load_average_before": round(load_before, 2),

@@ -38,7 +38,7 @@ from vgaifoso_core.seeding import RoleSeeds
 from vgaifoso_core.trainer import rollout_metrics
 
 from .actors import ObserverLearnerActor, PolicyLearnerActor, RewardLearnerActor, RolloutWorkerActor, runtime_env
-from .replay.actor import ReplayActor, StoreSpec
+from .replay.actor import StoreSpec, start_replay_actor
 from .replay.store import StoreError
 from .learners import TransitionBatch
 from .rollout_worker import WorkerBatch
@@ -117,9 +117,9 @@ class RayEngine:
         self.cfg = replace(cfg, env=replace(cfg.env, num_envs=runtime.workers * runtime.envs_per_worker))
         capacity = store_capacity(self.cfg)
         self._replay_actor = None
+        self.store = StoreSpec(runtime.replay, self.run_id, capacity)
         if runtime.replay is None and cfg.is_visual:
-            self._replay_actor = ReplayActor.remote(capacity, self.run_id)
-        self.store = StoreSpec(runtime.replay, self.run_id, capacity, self._replay_actor)
+            self._replay_actor, self.store = start_replay_actor(capacity, self.run_id)
         resources = ray.cluster_resources()
         cpus = cpus_per_worker(resources.get("CPU", 1), runtime.workers)
         seeds = RoleSeeds.of(cfg.seed)

@@ -79,16 +79,26 @@ class RemoteStore:
         pass
 
 
+def start_replay_actor(capacity: int, run_id: str) -> tuple[Any, "StoreSpec"]:
+    """The run's `ReplayActor`, and the spec by which the other processes reach it: by its name, not its
+    handle. A handle among a restartable actor's constructor arguments (the rollout workers') is an
+    object in the store to Ray, which then logs an error at every worker's start that a restart may fail
+    (ray-project/ray#53727); a name is a plain string, and a restarted worker looks the store up anew."""
+    name = f"vgaifoso-replay-{run_id}"
+    handle = ReplayActor.options(name=name).remote(capacity, run_id)
+    return handle, StoreSpec(None, run_id, capacity, actor_name=name)
+
+
 @dataclass(frozen=True)
 class StoreSpec:
-    """How a process reaches the run's replay store: a Redis URL, or the handle of the ReplayActor."""
+    """How a process reaches the run's replay store: a Redis URL, or the name of its `ReplayActor`."""
 
     url: str | None
     run_id: str
     capacity: int
-    actor: Any = None
+    actor_name: str | None = None
 
     def open(self) -> StoreClient:
         if self.url is None:
-            return RemoteStore(self.actor)
+            return RemoteStore(ray.get_actor(self.actor_name))
         return open_store(self.url, self.run_id, self.capacity)
