@@ -11,6 +11,7 @@ from pathlib import Path
 
 import pytest
 
+from vgaifoso_core.config import load_toml
 from vgaifoso_core.demos import states_path_for
 from vgaifoso_core.evaluation import HELD_OUT_FIRST_SEED
 from vgaifoso_experiments.run_lock import hold_run_lock
@@ -50,7 +51,8 @@ def small_run(tmp_path_factory, ip_demos):
     cfg.write_text('eval_episodes = 1\nnum_demos = 3\n[env]\nnum_envs = 2\n[ppo]\nrollout_steps = 128\nminibatches = 4\n'
                    'epochs = 2\n[observer]\nminibatches_per_epoch = 2\nbatch_size = 32\n')
     proc = vgaifoso("train", "--algo", "vgaifo-so", "--env", "InvertedPendulum-v5", "--demos", str(ip_demos),
-                    "--config", str(cfg), "--total-steps", "512", "--out", str(run))
+                    "--config", str(cfg), "--total-steps", "512", "--set", "ppo.init_log_std=-0.5",
+                    "--set", "ppo.epochs=3", "--out", str(run))
     return run, json.loads(proc.stdout.strip().splitlines()[-1]), proc.stderr
 
 
@@ -60,6 +62,9 @@ def test_train_writes_plots_video_and_progress(small_run):
     for name in ("learning_curve.png", "expert_vs_imitator.gif", "metrics.jsonl", "config.toml", "summary.json"):
         assert (run / name).stat().st_size > 0, name
     assert "it 2/2" in stderr and "eta" in stderr and "normalized return" in stderr
+    # --set's keys on top of the file's, the file's other keys kept, the flags' own keys last
+    cfg = load_toml(run / "config.toml")
+    assert (cfg.ppo.init_log_std, cfg.ppo.epochs, cfg.ppo.minibatches, cfg.total_steps) == (-0.5, 3, 4, 512)
 
 
 def test_eval_run_dir_json(small_run):

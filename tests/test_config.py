@@ -1,5 +1,6 @@
 """The config: typed, frozen, strict about keys and types, and round-trips through TOML."""
 
+import argparse
 import dataclasses
 import math
 import re
@@ -8,6 +9,7 @@ import pytest
 
 from vgaifoso_core import config
 from vgaifoso_core.config import ConfigError, TrainConfig, from_dict, load_toml, to_toml
+from vgaifoso_core.inputs import config_assignment
 
 
 def test_defaults_and_derived_values():
@@ -66,6 +68,44 @@ def test_overrides_keep_the_base():
     base = from_dict({"seed": 5, "ppo": {"epochs": 4}})
     cfg = from_dict({"ppo": {"gamma": 0.9}}, base)
     assert (cfg.seed, cfg.ppo.epochs, cfg.ppo.gamma) == (5, 4, 0.9)
+
+
+@pytest.mark.parametrize("text, key, value", [
+    ("ppo.init_log_std=-0.5", "ppo.init_log_std", -0.5),
+    ("total_steps=1000", "total_steps", 1000),
+    ("env.fixed_horizon=true", "env.fixed_horizon", True),
+    ("ppo.hidden_sizes=[64, 64]", "ppo.hidden_sizes", [64, 64]),
+    ("env.id=Hopper-v5", "env.id", "Hopper-v5"),  # a bare word: a string
+    ('env.id="Walker2d-v5"', "env.id", "Walker2d-v5"),
+])
+def test_a_set_flag_reads_its_value_as_toml_or_else_a_string(text, key, value):
+    assert config_assignment(text) == (key, value)
+
+
+@pytest.mark.parametrize("text", ["ppo.epochs", "=3", "ppo..epochs=3", ".epochs=3"])
+def test_a_set_flag_without_a_dotted_key_and_a_value_is_refused(text):
+    with pytest.raises(argparse.ArgumentTypeError, match="expected KEY=VALUE"):
+        config_assignment(text)
+
+
+def test_assignments_set_nested_keys_on_the_base_and_the_last_one_wins():
+    base = from_dict({"seed": 5, "ppo": {"epochs": 4}})
+    cfg = config.from_assignments([("ppo.gamma", 0.9), ("ppo.init_log_std", -0.5), ("ppo.gamma", 0.95),
+                                   ("env.id", "Hopper-v5")], base)
+    assert (cfg.seed, cfg.ppo.epochs, cfg.ppo.gamma, cfg.ppo.init_log_std, cfg.env.id) == (5, 4, 0.95, -0.5, "Hopper-v5")
+    assert cfg.env.num_envs == base.env.num_envs
+
+
+@pytest.mark.parametrize("pairs, phrase", [
+    ([("ppo.learning_rat", 0.1)], "unknown config key 'ppo.learning_rat'"),
+    ([("ppo.epochs", "two")], "config key 'ppo.epochs' must be an integer"),
+    ([("ppo", 1)], "config key 'ppo' must be a table"),
+    ([("ppo.gamma", 0.9), ("ppo.gamma.x", 1)], "config key 'ppo.gamma' is given a value and keys below it"),
+    ([("ppo.gamma.x", 1), ("ppo.gamma", 0.9)], "config key 'ppo.gamma' is given a value and keys below it"),
+])
+def test_bad_assignments_are_refused_with_the_key_named(pairs, phrase):
+    with pytest.raises(ConfigError, match=re.escape(phrase)):
+        config.from_assignments(pairs, TrainConfig())
 
 
 def _numeric_keys() -> dict[str, type]:

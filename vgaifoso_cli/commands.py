@@ -26,7 +26,7 @@ from vgaifoso_core.demos import (DemoError, check_demos_target, frames_sha256, l
                     save_demos, states_path_for)
 from vgaifoso_core.divergence import TrainingDiverged
 from vgaifoso_core.faults import RunStopped
-from vgaifoso_core.inputs import UsageError, config_integer, integer, real
+from vgaifoso_core.inputs import UsageError, config_assignment, config_integer, integer, real
 from vgaifoso_demonstrators.minari_demos import DEFAULT_TOLERANCE  # Minari itself is imported only by the commands that use it
 from vgaifoso_core.paths import REPO_ROOT, cache_dir, cache_entry_lock, safe_name
 from vgaifoso_experiments.run_lock import hold_run_lock
@@ -45,6 +45,9 @@ def _load_config(path: str | None, base: TrainConfig | None = None) -> TrainConf
 
 
 def _with_overrides(cfg: TrainConfig, args: argparse.Namespace) -> TrainConfig:
+    """The config file's values, then `--set`'s keys, then the dedicated flags (--seed, --env, ...)."""
+    if getattr(args, "set", None):
+        cfg = config_mod.from_assignments(args.set, cfg)
     changes = {}
     for flag, key in (("total_steps", "total_steps"), ("seed", "seed"), ("algo", "algo"), ("num_demos", "num_demos"),
                       ("device", "device")):
@@ -300,7 +303,7 @@ def _train(args: argparse.Namespace, out: Path, new_cfg: TrainConfig | None, eng
             asked = getattr(args, flag, None)
             if asked is not None and asked != have:
                 raise ValueError(f"--resume {out}: that run is {flag} {have}, not {asked}; drop --{flag} or start a new run")
-        for flag in ("seed", "num_demos", "device", "config", "demos"):
+        for flag in ("seed", "num_demos", "device", "config", "demos", "set"):
             if getattr(args, flag, None) is not None:
                 raise ValueError(f"--resume {out}: --{flag.replace('_', '-')} cannot change a run that exists; drop it, "
                                  "or start a new run with --out")
@@ -483,6 +486,9 @@ def build_parser(extend: Callable[[argparse._SubParsersAction], None] | None = N
     tr.add_argument("--env")
     tr.add_argument("--demos", help="demo video file (default: recorded from the shipped expert, cached)")
     tr.add_argument("--config", help="TOML config; flags override it")
+    tr.add_argument("--set", action="append", type=config_assignment, metavar="KEY=VALUE",
+                    help="a config key on top of --config, e.g. ppo.init_log_std=-0.5 (repeatable; the flags "
+                         "below still win)")
     tr.add_argument("--total-steps", type=config_integer("total_steps"))
     tr.add_argument("--num-demos", type=config_integer("num_demos"))
     tr.add_argument("--seed", type=SEED)

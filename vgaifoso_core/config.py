@@ -12,6 +12,7 @@ import math
 import tomllib
 import types
 import typing
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -545,6 +546,23 @@ def from_dict(table: dict[str, Any], base: TrainConfig | None = None) -> TrainCo
         return _build(TrainConfig, table, base=base if base is not None else TrainConfig())
     except TypeError as exc:  # pragma: no cover - dataclass construction guards
         raise ConfigError(str(exc)) from exc
+
+
+def from_assignments(assignments: Iterable[tuple[str, Any]], base: TrainConfig) -> TrainConfig:
+    """`base` with dotted keys set (`("ppo.init_log_std", -0.5)`, the command line's `--set`), checked as a
+    config file's keys are; a later assignment of the same key wins."""
+    table: dict[str, Any] = {}
+    for key, value in assignments:
+        node = table
+        *sections, leaf = key.split(".")
+        for depth, name in enumerate(sections):
+            node = node.setdefault(name, {})
+            if not isinstance(node, dict):
+                raise ConfigError(f"config key '{'.'.join(sections[:depth + 1])}' is given a value and keys below it")
+        if isinstance(node.get(leaf), dict):
+            raise ConfigError(f"config key '{key}' is given a value and keys below it")
+        node[leaf] = value
+    return from_dict(table, base)
 
 
 def read_toml(path: str | Path, what: str = "config file", error: type[Exception] = ConfigError) -> dict:

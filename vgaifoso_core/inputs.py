@@ -14,9 +14,10 @@ import math
 import os
 import socket
 import sys
+import tomllib
 from collections.abc import Callable
 from pathlib import Path
-from typing import NoReturn
+from typing import Any, NoReturn
 from urllib.parse import SplitResult, urlsplit
 
 
@@ -82,6 +83,21 @@ def config_integer(key: str) -> Callable[[str], int]:
     return integer(int(rng.lo), int(rng.hi))
 
 
+
+
+def config_assignment(text: str) -> tuple[str, Any]:
+    """An argparse type for `--set KEY=VALUE`: a dotted config key and its value, read as a TOML value
+    (a number, true/false, a list, a quoted string) or, where that fails, as a bare string
+    (`env.id=Hopper-v5`). The key and the value's type are checked by config.from_assignments."""
+    key, sep, value = text.partition("=")
+    key = key.strip()
+    if not sep or not all(key.split(".")):
+        raise argparse.ArgumentTypeError(f"expected KEY=VALUE with a dotted config key, such as "
+                                         f"ppo.init_log_std=-0.5; got {text!r}")
+    try:
+        return key, tomllib.loads(f"v = {value}")["v"]
+    except tomllib.TOMLDecodeError:
+        return key, value.strip()
 
 
 def port_or_zero(text: str) -> int:
