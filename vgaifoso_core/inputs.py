@@ -83,8 +83,6 @@ def config_integer(key: str) -> Callable[[str], int]:
     return integer(int(rng.lo), int(rng.hi))
 
 
-
-
 def config_assignment(text: str) -> tuple[str, Any]:
     """An argparse type for `--set KEY=VALUE`: a dotted config key and its value, read as a TOML value
     (a number, true/false, a list, a quoted string) or, where that fails, as a bare string
