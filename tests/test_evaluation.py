@@ -11,3 +11,9 @@ def test_the_reported_score_is_the_held_out_final_and_says_which_it_is():
     assert reported_score({"normalized_return": 0.606, FINAL_EVAL_KEY: {"normalized_return": 0.304}}) == (0.304, "held-out final")
     assert reported_score({"normalized_return": 0.606}) == (0.606, "last evaluation")
     assert reported_score({FINAL_EVAL_KEY: {"normalized_return": float("nan")}}) == (None, "held-out final")
+
+
+def test_a_score_prints_with_three_decimals_and_no_score_as_a_dash():
+    from vgaifoso_core.evaluation import score_text
+
+    assert (score_text(0.30449), score_text(-0.0556), score_text(None)) == ("0.304", "-0.056", "-")

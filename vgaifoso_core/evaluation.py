@@ -67,6 +67,11 @@ def reported_score(summary: dict) -> tuple[float | None, str]:
     return None, what
 
 
+def score_text(score: float | None) -> str:
+    """A `reported_score` value as every message prints it: three decimals, "-" for no score."""
+    return "-" if score is None else f"{score:.3f}"
+
+
 def held_out_evaluation(act: ActFn, env_cfg: EnvConfig, episodes: int) -> EvalResult:
     """The run's reported score: `episodes` episodes on seeds no training or periodic evaluation used.
     Periodic evaluations steer stopping (and a run stopped at a target reports a maximum by construction);
