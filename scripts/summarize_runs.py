@@ -15,6 +15,7 @@ import math
 
 import numpy as np
 
+from vgaifoso_core.evaluation import figure_text
 from vgaifoso_reporting.report import RunRecord, find_runs
 
 
@@ -23,24 +24,20 @@ def _mean_last(run: RunRecord, key: str, n: int) -> float:
     return float(np.nanmean(values)) if values else math.nan
 
 
-def _fmt(x: float | None, spec: str = ".3f") -> str:
-    return "-" if x is None or (isinstance(x, float) and math.isnan(x)) else format(x, spec)
-
-
 def run_row(run: RunRecord, target: float, last: int) -> list[str]:
     """The table's cells for one run."""
     evals = run.evals
     best = max(evals, key=lambda r: r["normalized_return"]) if evals else None
-    final = _fmt(run.final_normalized) + ("" if run.held_out is not None else " (last periodic)")
+    final = figure_text(run.final_normalized) + ("" if run.held_out is not None else " (last periodic)")
     steps = run.steps_to(target)
     return [
-        run.env, run.algo, str(run.num_demos), str(run.seed), final, _fmt(run.final_return, ".0f"),
-        _fmt(run.last_mean_normalized(5)),
+        run.env, run.algo, str(run.num_demos), str(run.seed), final, figure_text(run.final_return, 0),
+        figure_text(run.last_mean_normalized(5)),
         f"{best['normalized_return']:.3f} ({best['env_steps'] / 1e3:.0f}k)" if best else "-",
         f"{steps:,}" if steps is not None else "not reached",
-        _fmt(_mean_last(run, "observer_l2_error_expert", last), ".2f"),
-        _fmt(_mean_last(run, "discriminator_accuracy", last), ".2f"),
-        f"{run.env_steps:,}", _fmt(run.wall_time_s / 60, ".1f") + " min" + ("" if run.complete else " (running)"),
+        figure_text(_mean_last(run, "observer_l2_error_expert", last), 2),
+        figure_text(_mean_last(run, "discriminator_accuracy", last), 2),
+        f"{run.env_steps:,}", figure_text(run.wall_time_s / 60, 1) + " min" + ("" if run.complete else " (running)"),
     ]
 
 

@@ -34,7 +34,7 @@ from pathlib import Path
 from vgaifoso_core import config as config_mod
 from vgaifoso_core import inputs
 from vgaifoso_core.config import CPUS_ENV
-from vgaifoso_core.evaluation import reported_score, score_text
+from vgaifoso_core.evaluation import figure_text, reported_score
 from vgaifoso_experiments.run_lock import busy_message
 
 from .commands import train_command
@@ -110,7 +110,7 @@ class Job:
 
     @property
     def score_text(self) -> str:
-        return score_text(self.normalized_return)
+        return figure_text(self.normalized_return)
 
     @property
     def log(self) -> Path:

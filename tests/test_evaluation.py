@@ -13,7 +13,11 @@ def test_the_reported_score_is_the_held_out_final_and_says_which_it_is():
     assert reported_score({FINAL_EVAL_KEY: {"normalized_return": float("nan")}}) == (None, "held-out final")
 
 
-def test_a_score_prints_with_three_decimals_and_no_score_as_a_dash():
-    from vgaifoso_core.evaluation import score_text
+def test_a_figure_prints_with_its_decimals_and_no_figure_as_a_dash():
+    import numpy as np
 
-    assert (score_text(0.30449), score_text(-0.0556), score_text(None)) == ("0.304", "-0.056", "-")
+    from vgaifoso_core.evaluation import figure_text
+
+    assert (figure_text(0.30449), figure_text(-0.0556), figure_text(None)) == ("0.304", "-0.056", "-")
+    assert (figure_text(2337.96, 1), figure_text(28.65, 0), figure_text(float("nan")), figure_text(np.float32("nan"), 2)) \
+        == ("2338.0", "29", "-", "-")

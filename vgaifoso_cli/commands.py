@@ -344,10 +344,10 @@ def _train(args: argparse.Namespace, out: Path, new_cfg: TrainConfig | None, eng
     summary = trainer.run()  # closes the engine, also on errors
     curve = plot_learning_curve(out, f"{cfg.algo} on {cfg.env.id}")
     video = side_by_side_video(out, trainer.demo, trainer.acting.deterministic_action, cfg.env)
-    from vgaifoso_core.evaluation import reported_score, score_text
+    from vgaifoso_core.evaluation import figure_text, reported_score
 
     score, what = reported_score(summary)
-    _log(f"done: {what} normalized return {score_text(score)} after {summary['env_steps']} env steps "
+    _log(f"done: {what} normalized return {figure_text(score)} after {summary['env_steps']} env steps "
          f"in {summary['wall_time_s']:.0f}s; curve {curve}; video {video}; metrics {out / 'metrics.jsonl'}")
     print(json_line({**summary, "run_dir": str(out), "learning_curve": str(curve), "video": str(video)}))
     return 0

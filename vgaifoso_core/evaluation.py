@@ -67,9 +67,10 @@ def reported_score(summary: dict) -> tuple[float | None, str]:
     return None, what
 
 
-def score_text(score: float | None) -> str:
-    """A `reported_score` value as every message prints it: three decimals, "-" for no score."""
-    return "-" if score is None else f"{score:.3f}"
+def figure_text(value: float | None, digits: int = 3) -> str:
+    """A figure as every message and table prints it: `digits` decimals, "-" where there is none (None or
+    NaN), so that a missing score never reads as a number."""
+    return "-" if value is None or math.isnan(value) else f"{value:.{digits}f}"
 
 
 def held_out_evaluation(act: ActFn, env_cfg: EnvConfig, episodes: int) -> EvalResult:

@@ -31,7 +31,7 @@ import numpy as np
 from vgaifoso_core import config as config_mod
 from vgaifoso_core.algorithms import ALGORITHMS, CONTROLS
 from vgaifoso_core.config import ConfigError, TrainConfig
-from vgaifoso_core.evaluation import FINAL_EVAL_KEY
+from vgaifoso_core.evaluation import FINAL_EVAL_KEY, figure_text
 from .paper_numbers import PAPER_ENV_STEPS, PAPER_NUM_DEMOS, paper_number
 from vgaifoso_experiments.run_archive import ARCHIVE_DIR, check_nothing_dropped, dedupe_runs, write_archive
 from vgaifoso_experiments.stats import Curve, Interval, aggregate_curves, first_reaching, iqm, t_interval
@@ -368,10 +368,6 @@ def control_scores(rows: Sequence[TableRow], env: str) -> ControlScores:
                                      len(r.series.runs)) for r in rows if r.series.env == env and r.series.is_control))
 
 
-def _fmt(v: float | None, digits: int = 3) -> str:
-    return "-" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{v:.{digits}f}"
-
-
 def fmt_duration(seconds: float) -> str:
     if math.isnan(seconds):
         return "-"
@@ -462,8 +458,8 @@ def results_markdown(rows: Sequence[TableRow], notes: Sequence[str], figures: di
             paper = paper_number(s.env, s.algo, s.num_demos) if not s.variant else None
             incomplete = f" ({r.incomplete} not finished)" if r.incomplete else ""
             lines.append(f"| {s.label}{' (control)' if s.is_control else ''} | {s.num_demos} | {fmt_runs(s)}{incomplete} | "
-                         f"{fmt_final(r)} | {_fmt(r.iqm)} | {_fmt(r.last_evals)} | {paper.label() if paper else '-'} | "
-                         f"{_fmt(r.final_return, 1)} | {fmt_steps(r)} | {fmt_env_steps(r)} | {fmt_duration(r.wall_time_s)} |")
+                         f"{fmt_final(r)} | {figure_text(r.iqm)} | {figure_text(r.last_evals)} | {paper.label() if paper else '-'} | "
+                         f"{figure_text(r.final_return, 1)} | {fmt_steps(r)} | {fmt_env_steps(r)} | {fmt_duration(r.wall_time_s)} |")
         lines.append("")
     notes = [*notes, *(f"{r.series.label} on {r.series.env}: its runs had step budgets of "
                        f"{' and '.join(f'{b:,}' for b in r.series.budgets)} env steps; each ran to the target or to its "
