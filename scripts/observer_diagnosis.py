@@ -65,6 +65,16 @@ def print_disagreement(observer: StateObserver, imitator_stacks, imitator_true, 
           f"the rest {np.median(expert.disagreement[~worst]):.2e}")
 
 
+def reward_model_state(engine: dict) -> dict:
+    """The reward model's saved state in either engine's checkpoint: the serial trainer keeps it at the
+    engine's top level, the Ray coordinator inside its reward learner's."""
+    if "reward_model" in engine:
+        return engine["reward_model"]
+    if "reward_learner" in engine:
+        return engine["reward_learner"]["model"]
+    raise SystemExit(f"this checkpoint holds no reward model (its engine has {sorted(engine)})")
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("run_dir", type=Path)
@@ -77,7 +87,7 @@ def main() -> None:
     if cfg.algo not in ("vgaifo-so", "control-untrained-d"):
         raise SystemExit(f"{args.run_dir} is a {cfg.algo} run: this diagnosis needs a state observer (vgaifo-so)")
     tree = load_checkpoint(args.run_dir / CHECKPOINT_FILE)
-    rm = tree["engine"]["reward_model"]
+    rm = reward_model_state(tree["engine"])
     demos_path = args.demos or Path(json.loads((args.run_dir / "run.json").read_text())["demos"])
     demo = load_demo_video(demos_path, expect=cfg.env).first(cfg.num_demos)
     expert = load_expert_states(demos_path, demo, StatesPurpose.OBSERVER_ANALYSIS)
