@@ -22,14 +22,12 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from vgaifoso_core.checkpoint import load_checkpoint
 from vgaifoso_core.demos import StatesPurpose, load_demo_video, load_expert_states
 from vgaifoso_core.discriminator import Discriminator
 from vgaifoso_core.envs import play_episodes
 from vgaifoso_core.frames import stacks_to_channels
 from vgaifoso_core.observer import StateObserver
-from vgaifoso_core.run_folder import CHECKPOINT_FILE
-from vgaifoso_core.trainer import load_run_policy
+from vgaifoso_core.trainer import load_run_policy, load_run_reward_model
 
 
 def rollout(act, env_cfg, episodes: int, seed: int) -> list[tuple[np.ndarray, np.ndarray]]:
@@ -65,16 +63,6 @@ def print_disagreement(observer: StateObserver, imitator_stacks, imitator_true, 
           f"the rest {np.median(expert.disagreement[~worst]):.2e}")
 
 
-def reward_model_state(engine: dict) -> dict:
-    """The reward model's saved state in either engine's checkpoint: the serial trainer keeps it at the
-    engine's top level, the Ray coordinator inside its reward learner's."""
-    if "reward_model" in engine:
-        return engine["reward_model"]
-    if "reward_learner" in engine:
-        return engine["reward_learner"]["model"]
-    raise SystemExit(f"this checkpoint holds no reward model (its engine has {sorted(engine)})")
-
-
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("run_dir", type=Path)
@@ -86,8 +74,7 @@ def main() -> None:
     policy, cfg, saved = load_run_policy(args.run_dir)
     if cfg.algo not in ("vgaifo-so", "control-untrained-d"):
         raise SystemExit(f"{args.run_dir} is a {cfg.algo} run: this diagnosis needs a state observer (vgaifo-so)")
-    tree = load_checkpoint(args.run_dir / CHECKPOINT_FILE)
-    rm = reward_model_state(tree["engine"])
+    rm = load_run_reward_model(args.run_dir)
     demos_path = args.demos or Path(json.loads((args.run_dir / "run.json").read_text())["demos"])
     demo = load_demo_video(demos_path, expect=cfg.env).first(cfg.num_demos)
     expert = load_expert_states(demos_path, demo, StatesPurpose.OBSERVER_ANALYSIS)

@@ -20,12 +20,10 @@ from pathlib import Path
 
 import numpy as np
 
-from vgaifoso_core.checkpoint import load_checkpoint
 from vgaifoso_core.demos import load_demo_video
 from vgaifoso_core.envs import play_episodes
 from vgaifoso_core.tcn import TCNEmbedder
-from vgaifoso_core.run_folder import CHECKPOINT_FILE
-from vgaifoso_core.trainer import load_run_policy
+from vgaifoso_core.trainer import load_run_policy, load_run_reward_model
 
 
 def video_variants(frames: np.ndarray, shift: int) -> dict[str, np.ndarray]:
@@ -56,9 +54,8 @@ def main() -> None:
     policy, cfg, saved = load_run_policy(args.run_dir)
     if cfg.algo != "tcn":
         raise SystemExit(f"{args.run_dir} is a {cfg.algo} run: this diagnosis reads a TCN embedding")
-    tree = load_checkpoint(args.run_dir / CHECKPOINT_FILE)
     embedder = TCNEmbedder(cfg.env.frame_height, cfg.env.frame_width, cfg.tcn)
-    embedder.load_state_dict(tree["engine"]["reward_model"]["embedder"])
+    embedder.load_state_dict(load_run_reward_model(args.run_dir)["embedder"])
     demos_path = args.demos or Path(json.loads((args.run_dir / "run.json").read_text())["demos"])
     demo = load_demo_video(demos_path, expect=cfg.env).first(cfg.num_demos)
 

@@ -10,14 +10,14 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import expert_states_for, tiny_config
+from conftest import assert_same_tree, expert_states_for, tiny_config
 from vgaifoso_core.checkpoint import load_checkpoint
 from vgaifoso_core.algorithms import ALGORITHMS
 from vgaifoso_core.demos import ExpertStates, load_demo_video
 from vgaifoso_core.run_folder import METRICS_FILE, RunFolder, RunStatus
 from vgaifoso_core.faults import EngineFault, RunStopped
 from vgaifoso_core.metric_schema import undeclared
-from vgaifoso_core.trainer import Engine, ImitationTrainer, load_run_policy
+from vgaifoso_core.trainer import Engine, ImitationTrainer, load_run_policy, load_run_reward_model
 
 
 def make_trainer(algo, ip_demos, out, expert_states=None, **changes):
@@ -122,6 +122,7 @@ def test_every_algorithm_runs_and_writes_its_folder(algo, ip_demos, tmp_path):
         assert rows[-1]["observer_l2_error_expert"] > 0 and "observer_loss" in rows[-1]
     policy, cfg, saved = load_run_policy(tmp_path)
     assert cfg.algo == algo and saved["env_steps"] == 512
+    assert_same_tree(load_run_reward_model(tmp_path), trainer.engine.reward_model.state_dict())
     assert (tmp_path / "config.toml").is_file() and (tmp_path / "checkpoint.pt").is_file()
 
 

@@ -19,7 +19,7 @@ import numpy as np
 import torch
 
 from . import config as config_mod
-from .checkpoint import load_checkpoint, save_checkpoint
+from .checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from .config import TrainConfig
 from .demos import DemoVideo, ExpertStates
 from .envs import PairedEnv
@@ -395,3 +395,16 @@ def load_run_policy(run_dir: Path) -> tuple[Policy, TrainConfig, dict]:
     policy.obs_rms.load_state_dict(tree["obs_rms"])
     policy.version = int(tree["version"])
     return policy, cfg, tree
+
+
+def load_run_reward_model(run_dir: Path) -> dict:
+    """The saved state of a run's reward model (its observer, D or TCN embedder) from the run's last
+    checkpoint, whichever engine wrote it: the serial trainer keeps it in its engine's tree, the Ray
+    coordinator inside its reward learner's (services/learners.py)."""
+    path = RunFolder(run_dir).checkpoint
+    engine = load_checkpoint(path, require=("engine",), fix="read another run's checkpoint")["engine"]
+    if "reward_model" in engine:
+        return engine["reward_model"]
+    if "reward_learner" in engine:
+        return engine["reward_learner"]["model"]
+    raise CheckpointError(f"checkpoint {path} holds no reward model (its engine has {sorted(engine)})")

@@ -16,7 +16,7 @@ from conftest import assert_same_tree, expert_states_for, tiny_config  # noqa: E
 from replay_fixtures import redis_launcher, redis_server  # noqa: E402, F401  (pytest fixtures)
 from services.coordinator import RayEngine, RuntimeOptions  # noqa: E402
 from vgaifoso_core.metric_schema import undeclared  # noqa: E402
-from vgaifoso_core.trainer import Engine  # noqa: E402
+from vgaifoso_core.trainer import Engine, load_run_reward_model  # noqa: E402
 from vgaifoso_core.demos import load_demo_video  # noqa: E402
 from vgaifoso_core.imitation import ABSORBING_REWARD_KEY  # noqa: E402
 from vgaifoso_core.trainer import ImitationTrainer  # noqa: E402
@@ -132,6 +132,7 @@ def test_ray_run_resumes_with_its_counters_weights_and_optimizers(ip_demos, tmp_
     assert (second.iteration, second.engine.env_steps, second.engine.weights.version) == (2, 512, 2)
     assert_same_tree(second.engine.state_dict(), saved["engine"])
     assert "observer" in saved["engine"]["reward_learner"]["model"]  # the observer learner's state rode along
+    assert_same_tree(load_run_reward_model(tmp_path), saved["engine"]["reward_learner"]["model"])  # the scripts' reader
     third = second._iteration()
     assert (third["iteration"], third["env_steps"], third["policy_version"]) == (3, 768, 3)
     assert third["worker_0_version_lag"] == 1  # the restarted workers act with the restored weights
