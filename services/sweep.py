@@ -8,8 +8,10 @@ train command as a subprocess, at most as many at once as the cluster fits (`--p
 it); `--serial` runs them one after another from this process, without Ray.
 
 A rerun of the same spec skips complete runs (summary.json), resumes interrupted ones
-(checkpoint.pt without summary.json) with `vgaifoso train --resume`, and starts the rest; a run
-that another process is training now (its folder's lock is held) is left alone. A failed
+(checkpoint.pt without summary.json) with `vgaifoso train --resume`, and starts the rest, but for
+those the spec's `archives` hold complete with the same config (on a clone, where the run folders
+are gone and the committed archives are not); a run that another process is training now (its
+folder's lock is held) is left alone. A failed
 run does not stop the others: the sweep prints which failed with the path of its log, and exits 1.
 Every run's output goes to `train.log` in its folder. A lock file (`<root>/.sweep.lock`) keeps a
 second sweep on this machine from running the same root at the same time.
@@ -303,12 +305,17 @@ def run_on_ray(jobs: Sequence[Job], on_start: Callable[[Job], None], on_finish: 
             on_finish(job, result)
 
 
+def _was(run: PlannedRun) -> str:
+    """What the plan found of a run: its folder's status, or 'archived' for a new run an archive holds."""
+    return "archived" if run.archived is not None else run.status.value
+
+
 def _table(jobs: Sequence[Job]) -> list[str]:
     lines = ["| run | was | outcome | wall time | normalized return (held-out final where recorded) |",
              "|---|---|---|---|---|"]
     for job in jobs:
         wall = "-" if math.isnan(job.wall_s) else f"{job.wall_s:.0f} s"
-        lines.append(f"| {job.run.name} | {job.run.status.value} | {job.outcome} | {wall} | {job.score_text} |")
+        lines.append(f"| {job.run.name} | {_was(job.run)} | {job.outcome} | {wall} | {job.score_text} |")
     return lines
 
 
@@ -318,9 +325,11 @@ def run_sweep(spec: SweepSpec, serial: bool = False, address: str | None = None,
     planned = plan_runs(spec)
     jobs = [Job(i + 1, run) for i, run in enumerate(planned)]
     total = len(jobs)
-    counts = {s: sum(j.run.status is s for j in jobs) for s in RunStatus}
+    counts = {s: sum(j.run.status is s and j.run.archived is None for j in jobs) for s in RunStatus}
+    archived = sum(j.run.archived is not None for j in jobs)
     log(f"sweep of {total} run{'s' if total != 1 else ''} under {spec.root}: {counts[RunStatus.COMPLETE]} complete, "
         f"{counts[RunStatus.INTERRUPTED]} interrupted, {counts[RunStatus.PARTIAL]} partial, {counts[RunStatus.NEW]} new"
+        + (f", {archived} archived" if archived else "")
         + (f", {counts[RunStatus.RUNNING]} running in other processes" if counts[RunStatus.RUNNING] else ""))
     for job in jobs:
         if job.run.config_changes:
@@ -328,12 +337,18 @@ def run_sweep(spec: SweepSpec, serial: bool = False, address: str | None = None,
             log(f"note: {job.run.name} ({job.run.status.value}) keeps its own config, which differs from the spec's: {shown}")
     if dry_run:
         for job in jobs:
-            log(f"[{job.index:>{len(str(total))}}/{total}] {job.run.status.value:<11} {job.run.name}")
+            log(f"[{job.index:>{len(str(total))}}/{total}] {_was(job.run):<11} {job.run.name}"
+                + (f" (as {job.run.archived})" if job.run.archived is not None else ""))
         return jobs
     tag = lambda job: f"[{job.index:>{len(str(total))}}/{total}]"  # noqa: E731
     todo = []
     for job in jobs:
-        if job.run.status is RunStatus.COMPLETE:
+        if job.run.archived is not None:
+            job.outcome = "skipped (archived)"
+            job.normalized_return, job.wall_s, what = _summary_numbers(job.run.archived)
+            log(f"{tag(job)} skipped  {job.run.name}: archived as {job.run.archived} ({what} {job.score_text}, "
+                f"trained {job.wall_s:.0f} s)")
+        elif job.run.status is RunStatus.COMPLETE:
             job.outcome = "skipped"
             job.normalized_return, job.wall_s, what = _summary_numbers(job.run.run_dir)
             log(f"{tag(job)} skipped  {job.run.name}: complete ({what} {job.score_text}, "

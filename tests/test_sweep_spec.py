@@ -19,6 +19,7 @@ from vgaifoso_core.paths import REPO_ROOT
 from vgaifoso_core.run_folder import RunFolder, RunStatus
 from vgaifoso_experiments.sweep_spec import SpecError, load_spec, parse_spec, plan_runs, run_config
 from vgaifoso_core.trainer import ImitationTrainer
+from vgaifoso_cli.commands import main as core_main
 
 
 def write(path: Path, text: str) -> Path:
@@ -218,6 +219,15 @@ def test_the_shipped_specs_load_and_plan():
     assert all(p.config.total_steps == (1_000_000 if p.env == "Swimmer-v5" else 300_000) for p in results)
     assert all(p.config.ppo.gamma == 0.9999 for p in results if p.env == "Swimmer-v5")
 
+    # The shipped specs count the committed archives: on a clean clone the untrained-D control's
+    # Hopper seed 0, archived in hopper_300k, is not run again, and nothing of another config stands in.
+    rows = plan_runs(load_spec(REPO_ROOT / "configs" / "sweeps" / "untrained_d_rows.toml", cwd=REPO_ROOT))
+    hopper0 = next(p for p in rows if (p.env, p.seed) == ("Hopper-v5", 0))
+    if hopper0.status is RunStatus.NEW:  # a checkout that trained it keeps its own folder
+        assert hopper0.archived.parent == REPO_ROOT / "docs" / "results" / "hopper_300k" / "runs" / "Hopper-v5"
+        assert hopper0.archived.name.startswith("control-untrained-d-n10-s0-")
+    assert not any(p.archived for p in rows if p.env == "HalfCheetah-v5")
+
 
 @pytest.mark.parametrize("name, option", [
     ("idp_absorbing", lambda c: c.discriminator.absorbing_state),
@@ -298,6 +308,22 @@ def test_plan_classifies_real_folders(tmp_path, ip_demos):
     changed = plan_runs(parse_spec({**table, "total_steps": 1024}))
     assert changed[0].status is RunStatus.COMPLETE
     assert changed[0].config_changes == ("total_steps: 512 -> 1024",)
+
+    # On a clone the run folders are gone and the report's archive of them is not: a spec naming the
+    # archive plans the archived complete run as done, the others as before; a config that differs
+    # in one key is another run.
+    results = tmp_path / "results"
+    assert core_main(["report", str(spec.run_dir("InvertedPendulum-v5", "gaifo", 3, 0)), "--out", str(results)]) == 0
+    clone = {**table, "root": str(tmp_path / "clone"), "archives": [str(tmp_path)]}
+    plan = plan_runs(parse_spec(clone))
+    copy = results / "runs" / "InvertedPendulum-v5"
+    assert [p.archived for p in plan] == [next(copy.iterdir()), None, None, None]
+    assert [p.status for p in plan] == [RunStatus.NEW] * 4
+    assert json.loads((plan[0].archived / "summary.json").read_text())["iterations"] == 2
+    assert [p.archived for p in plan_runs(parse_spec({**clone, "total_steps": 1024}))] == [None] * 4
+    assert plan_runs(parse_spec({**clone, "root": table["root"]}))[0].archived is None  # its own folder wins
+    with pytest.raises(SpecError, match="key 'archives': .* holds no report archive"):
+        parse_spec({**clone, "archives": [str(tmp_path / "root")]})
 
     moved = RunFolder(seed2).move_aside_partial()
     assert moved.name == "metrics.jsonl.aborted-1" and RunFolder(seed2).status() is RunStatus.NEW

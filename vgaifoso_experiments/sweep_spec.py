@@ -6,7 +6,9 @@ A spec names lists of algorithms, envs, demo counts and seeds; the sweep runs th
     <root>/<env>/<algo>/demos<k>/seed<s>
 
 so that running the same spec again finds every run: complete ones (summary.json) are skipped,
-interrupted ones (checkpoint.pt without summary.json) are resumed, the rest start. The format:
+interrupted ones (checkpoint.pt without summary.json) are resumed, the rest start, except those a
+report archive named in `archives` already holds complete with the very config the spec asks for
+(run folders stay on the machine that trained them; the archives are what a clone has). The format:
 
     root = "runs/sweeps/cpu_hour"     # required: where the run folders go
     algos = ["vgaifo-so", "gaifo"]    # required (here or in every [[grid]]): names from algorithms.ALGORITHMS
@@ -17,6 +19,8 @@ interrupted ones (checkpoint.pt without summary.json) are resumed, the rest star
     config = "configs/main.toml"      # optional: the base TrainConfig file of every run
     cpus_per_run = 1.0                # Ray resources of one run (default 1 CPU, no GPU); a fractional
     gpus_per_run = 0.0                #   GPU share lets several runs use one GPU (0.125: eight at once)
+    archives = ["docs/results"]       # optional: report archives (or folders holding them) whose complete
+                                      #   runs count as done, matched by their whole config
 
     [env_configs]                     # optional: per env, a config file layered on top of `config`
     "Swimmer-v5" = "configs/swimmer.toml"
@@ -55,6 +59,7 @@ from vgaifoso_core.config import RANGES, ConfigError, Range, TrainConfig, read_t
 from vgaifoso_core.paths import safe_name
 from vgaifoso_core.run_folder import CONFIG_FILE, RunFolder, RunStatus
 
+from .run_archive import ArchiveError, archived_complete_runs
 from .run_lock import busy_pid
 
 SHIPPED_DEMO_EPISODES = 20  # what the default (shipped-expert) demo recording holds: vgaifoso_cli.commands.DEFAULT_DEMO_EPISODES
@@ -84,6 +89,7 @@ class _Scalars(_Lists):
     config: str | None = None
     cpus_per_run: float = 1.0
     gpus_per_run: float = 0.0
+    archives: tuple[str, ...] | None = None
 
 
 _TABLE_KEYS = ("env_configs", "demos", "overrides", "env_overrides", "grid")
@@ -127,6 +133,9 @@ class SweepSpec:
     # Ray resources of one run.
     cpus_per_run: float = 1.0
     gpus_per_run: float = 0.0
+    # Report archives, or folders holding them, whose complete runs of a grid point's exact config
+    # stand for that run: the sweep does not train it again.
+    archives: tuple[Path, ...] = ()
     # The spec file it came from (for messages).
     source: Path | None = None
 
@@ -266,10 +275,16 @@ def parse_spec(table: dict[str, Any], cwd: Path | None = None, source: Path | No
         raise SpecError(f"key 'config': config file {config_path} does not exist")
     if resolve(top.root).exists() and not resolve(top.root).is_dir():
         raise SpecError(f"key 'root': {resolve(top.root)} is a file, not a folder; choose a folder for the runs")
+    archives = tuple(resolve(p) for p in top.archives or ())
+    for path in archives:
+        try:
+            archived_complete_runs(path)
+        except ArchiveError as exc:
+            raise SpecError(f"key 'archives': {exc}") from None
     spec = SweepSpec(root=resolve(top.root), grids=tuple(grids), total_steps=top.total_steps, config=config_path,
                      env_configs=per_env["env_configs"], demos=per_env["demos"], overrides=overrides,
                      env_overrides=env_overrides, cpus_per_run=top.cpus_per_run, gpus_per_run=top.gpus_per_run,
-                     source=source)
+                     archives=archives, source=source)
     # Build one config per env now, so a bad override or file fails before anything runs.
     for env in spec.envs:
         run_config(spec, env, grids[0].algos[0], grids[0].num_demos[0], grids[0].seeds[0])
@@ -348,6 +363,9 @@ class PlannedRun:
     config_changes: tuple[str, ...] = ()
     # For a running run: the pid of the process holding its folder (-1: it could not be told).
     holder_pid: int | None = None
+    # For a new run: the archived copy of a complete run of exactly its config (`SweepSpec.archives`),
+    # which the sweep reports instead of training it again.
+    archived: Path | None = None
 
     @property
     def name(self) -> str:
@@ -361,8 +379,20 @@ def _saved_config(run_dir: Path) -> TrainConfig | None:
         return None
 
 
+def _archived_by_point(spec: SweepSpec) -> dict[tuple[str, str, int, int], list[tuple[TrainConfig, Path]]]:
+    """(env, algo, num_demos, seed) -> the configs and folders of the complete runs the spec's archives hold."""
+    found: dict[tuple[str, str, int, int], list[tuple[TrainConfig, Path]]] = {}
+    for folder in spec.archives:
+        for path in archived_complete_runs(folder):
+            saved = _saved_config(path)
+            if saved is not None:
+                found.setdefault((saved.env.id, saved.algo, saved.num_demos, saved.seed), []).append((saved, path))
+    return found
+
+
 def plan_runs(spec: SweepSpec) -> list[PlannedRun]:
     """Every grid point of the spec with its status, in the spec's order."""
+    archived = _archived_by_point(spec)
     planned = []
     for env, algo, k, seed in spec.points():
         run_dir = spec.run_dir(env, algo, k, seed)
@@ -375,6 +405,10 @@ def plan_runs(spec: SweepSpec) -> list[PlannedRun]:
             changes = tuple(config_differences(saved, cfg)) if saved is not None else ("config.toml unreadable",)
         if status is RunStatus.INTERRUPTED:
             engine = RunFolder(run_dir).engine()
+        copy = None
+        if status is RunStatus.NEW:  # a folder of its own, whatever it holds, wins over an archived copy
+            copy = next((path for saved, path in archived.get((env, algo, k, seed), ())
+                         if not config_differences(saved, cfg)), None)
         planned.append(PlannedRun(env, algo, k, seed, run_dir, cfg, spec.demos.get(env), status, engine, changes,
-                                  holder))
+                                  holder, copy))
     return planned

@@ -4,6 +4,7 @@ one killed before any checkpoint starts over."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import signal
@@ -142,6 +143,16 @@ def test_killed_runs_resume_or_start_over(tmp_path, ip_demos):
     assert len(aborted.read_text().splitlines()) == killed_rows  # moved aside, not deleted
     assert any("killed before its first checkpoint" in line for line in lines)
     assert [j.outcome for j in run_sweep(spec, serial=True, log=lambda _l: None)] == ["skipped", "skipped"]
+
+    # A clone has the report's archive of these runs and not their folders: a spec naming the archive
+    # reports the archived runs' scores and trains neither again.
+    assert cli_main(["report", str(spec.root), "--out", str(tmp_path / "results")]) == 0
+    clone = dataclasses.replace(spec, root=tmp_path / "clone", archives=(tmp_path / "results",))
+    lines = []
+    again = run_sweep(clone, serial=True, log=lines.append)
+    assert [j.outcome for j in again] == ["skipped (archived)"] * 2, lines
+    assert [j.normalized_return for j in again] == [j.normalized_return for j in done]
+    assert "2 archived" in lines[0] and not (tmp_path / "clone" / IP).exists()
 
 
 def test_a_run_another_process_trains_is_left_alone(tmp_path, ip_demos):
