@@ -16,7 +16,6 @@ that is large beside a dimension's spread is a dimension the discriminator canno
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 
 import numpy as np
@@ -27,6 +26,7 @@ from vgaifoso_core.discriminator import Discriminator
 from vgaifoso_core.envs import play_episodes
 from vgaifoso_core.frames import stacks_to_channels
 from vgaifoso_core.observer import StateObserver
+from vgaifoso_core.run_folder import RunFolder
 from vgaifoso_core.trainer import load_run_policy, load_run_reward_model
 
 
@@ -75,7 +75,9 @@ def main() -> None:
     if cfg.algo not in ("vgaifo-so", "control-untrained-d"):
         raise SystemExit(f"{args.run_dir} is a {cfg.algo} run: this diagnosis needs a state observer (vgaifo-so)")
     rm = load_run_reward_model(args.run_dir)
-    demos_path = args.demos or Path(json.loads((args.run_dir / "run.json").read_text())["demos"])
+    demos_path = args.demos or RunFolder(args.run_dir).demos()
+    if demos_path is None:
+        raise SystemExit(f"{args.run_dir} has no run.json to name its demo file: pass --demos")
     demo = load_demo_video(demos_path, expect=cfg.env).first(cfg.num_demos)
     expert = load_expert_states(demos_path, demo, StatesPurpose.OBSERVER_ANALYSIS)
     d = expert.state_dim

@@ -15,7 +15,6 @@ reward: a policy scoring near the frozen video is paid nothing for what it does.
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 
 import numpy as np
@@ -23,6 +22,7 @@ import numpy as np
 from vgaifoso_core.demos import load_demo_video
 from vgaifoso_core.envs import play_episodes
 from vgaifoso_core.tcn import TCNEmbedder
+from vgaifoso_core.run_folder import RunFolder
 from vgaifoso_core.trainer import load_run_policy, load_run_reward_model
 
 
@@ -56,7 +56,9 @@ def main() -> None:
         raise SystemExit(f"{args.run_dir} is a {cfg.algo} run: this diagnosis reads a TCN embedding")
     embedder = TCNEmbedder(cfg.env.frame_height, cfg.env.frame_width, cfg.tcn)
     embedder.load_state_dict(load_run_reward_model(args.run_dir)["embedder"])
-    demos_path = args.demos or Path(json.loads((args.run_dir / "run.json").read_text())["demos"])
+    demos_path = args.demos or RunFolder(args.run_dir).demos()
+    if demos_path is None:
+        raise SystemExit(f"{args.run_dir} has no run.json to name its demo file: pass --demos")
     demo = load_demo_video(demos_path, expect=cfg.env).first(cfg.num_demos)
 
     scores: dict[str, list[float]] = {}

@@ -14,11 +14,12 @@ def test_run_folder_owns_the_files_and_reads_them(tmp_path):
     """RunFolder: a new folder, its run.json, its metrics rows and its summary, as the trainer writes them."""
     folder = RunFolder(tmp_path / "run")
     assert folder.status() is RunStatus.NEW and folder.run_info() is None and folder.engine() is None
+    assert folder.demos() is None
     assert folder.metrics_rows() == [] and folder.read_summary() is None
     folder.write_run_info(tmp_path / "demos.npz", "ray", "abc")
     assert folder.run_info() == {"demos": str((tmp_path / "demos.npz").resolve()), "engine": "ray",
                                  "demos_frames_sha256": "abc"}
-    assert folder.engine() == "ray"
+    assert folder.engine() == "ray" and folder.demos() == (tmp_path / "demos.npz").resolve()
     folder.metrics.write_text('{"iteration": 1}\n\n{"iteration": 2}\n')
     assert folder.status() is RunStatus.PARTIAL and [r["iteration"] for r in folder.metrics_rows()] == [1, 2]
     assert not folder.holds_run()  # no checkpoint yet: a new run may start here

@@ -117,6 +117,11 @@ class RunFolder:
         info = self.run_info()
         return None if info is None else info.get("engine")
 
+    def demos(self) -> Path | None:
+        """The demo file `vgaifoso train` recorded the run was trained on; None without run.json."""
+        info = self.run_info()
+        return None if info is None else Path(info["demos"])
+
     def write_run_info(self, demos: Path, engine: str, demos_frames_sha256: str) -> None:
         """Create the folder and its run.json: the start of a new run."""
         self.path.mkdir(parents=True, exist_ok=True)
