@@ -2,11 +2,12 @@
 
     python scripts/summarize_runs.py [--target 0.95] [--last 20] RUN_DIR_OR_ROOT [...]
 
-Per run: its config variant (the report's label: the keys where it differs from the default among
-the runs of its env, algorithm and demo count), its held-out final (normalized, and its return), the mean of its last 5 periodic evaluations,
-its best evaluation and where, the env steps to the target, the observer's L2 error on the expert's states
-and D's accuracy averaged over its last iterations, and its wall time. Folders are read as `vgaifoso
-report` reads them (report archives included), so the figures are the report's.
+Per run: its config variant (the report's label: the keys where it differs from the default among the
+runs of its env, algorithm and demo count), its held-out final (normalized, and its return), the mean of
+its last 5 periodic evaluations, its best evaluation and where, the env steps to the target, the
+observer's L2 error on the expert's states and D's accuracy averaged over its last iterations, and its
+wall time. Folders are read as `vgaifoso report` reads them (report archives included), so the figures
+are the report's.
 """
 
 from __future__ import annotations
@@ -32,7 +33,8 @@ def run_row(run: RunRecord, target: float, last: int, variant: str = "") -> list
     final = figure_text(run.final_normalized) + ("" if run.held_out is not None else " (last periodic)")
     steps = run.steps_to(target)
     return [
-        run.env, run.algo, str(run.num_demos), str(run.seed), f"`{variant}`" if variant else "default", final, figure_text(run.final_return, 0),
+        run.env, run.algo, str(run.num_demos), str(run.seed), f"`{variant}`" if variant else "default", final,
+        figure_text(run.final_return, 0),
         figure_text(run.last_mean_normalized(5)),
         f"{best['normalized_return']:.3f} ({best['env_steps'] / 1e3:.0f}k)" if best else "-",
         f"{steps:,}" if steps is not None else "not reached",
