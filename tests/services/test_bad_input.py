@@ -290,13 +290,14 @@ def folder_named_npz(b: Bench) -> dict[str, str]:
     return {"file": str(b.tmp / "dir.npz")}
 
 
-def sweep_spec(root: str) -> Callable[[Bench], dict[str, str]]:
-    """A valid one-run sweep spec whose root is `root` ({tmp} and {file} filled in)."""
+def sweep_spec(root: str, extra: str = "") -> Callable[[Bench], dict[str, str]]:
+    """A valid one-run sweep spec whose root is `root`, with the top-level lines `extra` ({tmp} and {file}
+    filled in in both)."""
 
     def prepare(b: Bench) -> dict[str, str]:
         values = {"tmp": str(b.tmp), **a_file(b)}
         spec = f'root = "{root.format(**values)}"\nalgos = ["gaifo"]\nenvs = ["InvertedPendulum-v5"]\n' \
-               'num_demos = [1]\ntotal_steps = 256\n'
+               'num_demos = [1]\ntotal_steps = 256\n' + extra.format(**values)
         return {**values, "spec": str(b.write("spec.toml", spec))}
     return prepare
 
@@ -445,6 +446,8 @@ CASES = [
     Case("sweep-spec-is-a-folder", nothing, ("sweep", "--dry-run", "{tmp}"), ("sweep spec", "is a folder")),
     Case("sweep-root-is-a-file", sweep_spec("{file}"), ("sweep", "--dry-run", "{spec}"),
          ("key 'root'", "is a file, not a folder")),
+    Case("sweep-archives-hold-no-archive", sweep_spec("{tmp}/sweep", 'archives = ["{tmp}"]\n'),
+         ("sweep", "--dry-run", "{spec}"), ("key 'archives'", "holds no report archive (no report_archive.json")),
     # numbers: types, ranges, finiteness, on the flags and in config files
     Case("total-steps-negative", nothing, swap(TRAIN, total_steps="-5"),
          ("argument --total-steps: -5 is out of range: use 1 to",)),
