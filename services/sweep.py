@@ -11,8 +11,8 @@ A rerun of the same spec skips complete runs (summary.json), resumes interrupted
 (checkpoint.pt without summary.json) with `vgaifoso train --resume`, and starts the rest, but for
 those the spec's `archives` hold complete with the same config (on a clone, where the run folders
 are gone and the committed archives are not); a run that another process is training now (its
-folder's lock is held) is left alone. A failed
-run does not stop the others: the sweep prints which failed with the path of its log, and exits 1.
+folder's lock is held) is left alone. A failed run does not stop the others: the sweep prints which
+failed with the path of its log, and exits 1.
 Every run's output goes to `train.log` in its folder. A lock file (`<root>/.sweep.lock`) keeps a
 second sweep on this machine from running the same root at the same time.
 """

@@ -110,16 +110,23 @@ def archived_fingerprints(archive: Path) -> dict[str, Path]:
     return {m.parent.name.rsplit("-", 1)[-1]: m.parent for m in archive.rglob(METRICS_FILE)}
 
 
-def archived_complete_runs(folder: Path) -> list[Path]:
-    """The archived copies of complete runs (summary.json) in every report archive at or under `folder`
-    (a results folder, its `runs/`, or a folder of results folders), sorted; ArchiveError if it holds no
-    archive, so that a mistyped path does not pass for an empty archive."""
+def find_archives(folder: Path) -> list[Path]:
+    """The report archives at or under `folder` (a results folder, its `runs/`, or a folder of results
+    folders), sorted; ArchiveError if it holds none, so that a mistyped path does not pass for an empty
+    archive."""
     folder = Path(folder)
     markers = [folder / MARKER_FILE] if (folder / MARKER_FILE).is_file() else sorted(folder.rglob(MARKER_FILE))
     if not markers:
         raise ArchiveError(f"{folder} " + (f"holds no report archive (no {MARKER_FILE} in it or below it)"
                                            if folder.is_dir() else "is not a folder"))
-    return sorted(s.parent for m in markers for s in m.parent.rglob(SUMMARY_FILE) if (s.parent / CONFIG_FILE).is_file())
+    return [m.parent for m in markers]
+
+
+def archived_complete_runs(folder: Path) -> list[Path]:
+    """The archived copies of complete runs (summary.json) in the report archives at or under `folder`
+    (`find_archives`), sorted."""
+    return sorted(s.parent for archive in find_archives(folder) for s in archive.rglob(SUMMARY_FILE)
+                  if (s.parent / CONFIG_FILE).is_file())
 
 
 def check_nothing_dropped(records: Sequence, out_dir: Path, drop_archived: bool) -> list[str]:

@@ -59,7 +59,7 @@ from vgaifoso_core.config import RANGES, ConfigError, Range, TrainConfig, read_t
 from vgaifoso_core.paths import safe_name
 from vgaifoso_core.run_folder import CONFIG_FILE, RunFolder, RunStatus
 
-from .run_archive import ArchiveError, archived_complete_runs
+from .run_archive import ArchiveError, archived_complete_runs, find_archives
 from .run_lock import busy_pid
 
 SHIPPED_DEMO_EPISODES = 20  # what the default (shipped-expert) demo recording holds: vgaifoso_cli.commands.DEFAULT_DEMO_EPISODES
@@ -278,7 +278,7 @@ def parse_spec(table: dict[str, Any], cwd: Path | None = None, source: Path | No
     archives = tuple(resolve(p) for p in top.archives or ())
     for path in archives:
         try:
-            archived_complete_runs(path)
+            find_archives(path)
         except ArchiveError as exc:
             raise SpecError(f"key 'archives': {exc}") from None
     spec = SweepSpec(root=resolve(top.root), grids=tuple(grids), total_steps=top.total_steps, config=config_path,
