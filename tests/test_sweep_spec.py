@@ -227,6 +227,9 @@ def test_the_shipped_specs_load_and_plan():
         assert hopper0.archived.parent == REPO_ROOT / "docs" / "results" / "hopper_300k" / "runs" / "Hopper-v5"
         assert hopper0.archived.name.startswith("control-untrained-d-n10-s0-")
     assert not any(p.archived for p in rows if p.env == "HalfCheetah-v5")
+    # and an option spec finds the protocol runs trained by hand with its option (no early stop on IDP)
+    true_states = plan_runs(load_spec(REPO_ROOT / "configs" / "sweeps" / "idp_true_states.toml", cwd=REPO_ROOT))
+    assert {p.seed for p in true_states if p.archived or p.status is not RunStatus.NEW} >= {0, 1}
 
 
 @pytest.mark.parametrize("name, option", [
@@ -237,6 +240,11 @@ def test_the_shipped_specs_load_and_plan():
     ("ip_augment", lambda c: c.observer.augment_shift == 4 and not c.env.fixed_horizon),
     ("idp_true_states", lambda c: c.discriminator.imitator_true_states and c.algo == "vgaifo-so"),
     ("idp_observer_epochs", lambda c: c.observer.epochs == 4 and c.algo == "vgaifo-so"),
+    ("idp_camera", lambda c: c.env.camera.distance == 2.0 and c.env.camera.lookat == (0.0, 0.0, 0.6)
+     and c.algo == "vgaifo-so"),
+    # the video baselines' locomotion cells: each task's shipped config, only the algo changed
+    ("visual_baseline_rows", lambda c: c.algo in ("vgaifo", "tcn") and c == dataclasses.replace(
+        config_mod.load_toml(REPO_ROOT / "configs" / f"{c.env.id.split('-')[0].lower()}.toml"), seed=c.seed, algo=c.algo)),
     ("idp_gaifo_gradient_penalty", lambda c: c.discriminator.gradient_penalty == 10.0 and c.algo == "gaifo"),
     ("swimmer_vgaifo_gradient_penalty", lambda c: c.discriminator.gradient_penalty == 10.0 and c.algo == "vgaifo"),
     ("idp_vgaifoso_gradient_penalty", lambda c: c.discriminator.gradient_penalty == 10.0 and c.algo == "vgaifo-so"),
@@ -272,6 +280,8 @@ def test_the_shipped_specs_load_and_plan():
 def test_the_option_specs_turn_their_option_on_for_every_run(name, option):
     plan = plan_runs(load_spec(REPO_ROOT / "configs" / "sweeps" / f"{name}.toml", cwd=REPO_ROOT))
     assert plan and all(option(p.config) for p in plan)
+    # the results' protocol on the double pendulum: no run stops at a score on the true reward
+    assert all(p.config.stop_at_normalized_return == 0.0 for p in plan if p.env == "InvertedDoublePendulum-v5")
 
 
 # -- planning on real run folders ----------------------------------------------------------------
