@@ -6,11 +6,11 @@ measured on held-out frames of that policy and on the expert's demo video.
         [--set env.camera.distance=2.0 ...] [--frames 20000] [--epochs 6] [--action-std 1.0]
 
 In training, the observer sees only the imitator's frames, whose states move as the policy learns; this
-asks what the frames (camera, size, stack) let any observer read, on states that span far more than the
+asks what the frames (camera, size, stack) let the same network read, on states that span far more than the
 expert's. Per state dimension it prints the mean absolute error on held-out random-policy frames beside
 their spread (std), and the error on the expert's frames beside the expert's spread: a dimension whose
-error is as large as the expert's spread is one D cannot compare the imitator with the expert on, however
-long the observer trains. The expert's true states are read for this measurement only
+error is as large as the expert's spread is one on which D can hardly compare the imitator with the
+expert through this observer. The expert's true states are read for this measurement only
 (`StatesPurpose.OBSERVER_ANALYSIS`), as the training loop's observer analysis reads them.
 """
 
@@ -66,8 +66,8 @@ def main() -> None:
     p.add_argument("--seed", type=int, default=0)
     args = p.parse_args()
 
-    torch.set_num_threads(1)  # a measurement that runs beside training runs; its figures do not depend on it
-    cfg = config_mod.from_assignments(args.set, config_mod.load_toml(args.config)) if args.set else config_mod.load_toml(args.config)
+    torch.set_num_threads(1)  # it runs beside training runs; one thread keeps it from crowding them
+    cfg = config_mod.from_assignments(args.set, config_mod.load_toml(args.config))
     env_cfg = cfg.env
     t0 = time.perf_counter()
     train_x, train_s = random_policy_frames(env_cfg, args.frames, args.seed + 1, args.action_std)
