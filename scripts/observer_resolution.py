@@ -29,7 +29,7 @@ from vgaifoso_core.demos import StatesPurpose, load_demo_video, load_expert_stat
 from vgaifoso_core.envs import PairedEnv
 from vgaifoso_core.frames import stacks_to_channels
 from vgaifoso_core.inputs import config_assignment
-from vgaifoso_core.observer import StateObserver
+from vgaifoso_core.observer import StateObserver, mean_l2_error
 
 
 def random_policy_frames(env_cfg: EnvConfig, n: int, seed: int, action_std: float) -> tuple[np.ndarray, np.ndarray]:
@@ -50,9 +50,9 @@ def random_policy_frames(env_cfg: EnvConfig, n: int, seed: int, action_std: floa
 
 def reading_errors(observer: StateObserver, frames: np.ndarray, states: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
     """Per state dimension the mean absolute error of the observer's reading and the states' std, and
-    the mean L2 error (the training loop's `observer_l2_error_*`)."""
-    error = observer.predict(frames) - states
-    return np.abs(error).mean(axis=0), states.std(axis=0), float(np.linalg.norm(error, axis=1).mean())
+    the mean L2 error as the training loop's `observer_l2_error_*` computes it."""
+    predicted = observer.predict(frames)
+    return np.abs(predicted - states).mean(axis=0), states.std(axis=0), mean_l2_error(predicted, states)
 
 
 def main() -> None:
@@ -77,6 +77,7 @@ def main() -> None:
     expert = load_expert_states(demos_path, demo, StatesPurpose.OBSERVER_ANALYSIS)
     expert_x = stacks_to_channels(demo.stacks(np.arange(demo.num_frames)))
 
+    torch.manual_seed(args.seed)  # the network's initial weights: the same seed, the same figures
     observer = StateObserver(train_x.shape[-1], env_cfg.frame_height, env_cfg.frame_width, train_s.shape[1], cfg.observer)
     observer.observe_states(train_s)
     generator = torch.Generator().manual_seed(args.seed)
