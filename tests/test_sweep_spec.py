@@ -251,6 +251,8 @@ def test_the_shipped_specs_load_and_plan():
     ("swimmer_vgaifoso_gradient_penalty",
      lambda c: c.discriminator.gradient_penalty == 10.0 and c.algo == "vgaifo-so" and c.env.id == "Swimmer-v5"),
     ("hopper_gaifo_gradient_penalty", lambda c: c.discriminator.gradient_penalty == 10.0 and c.algo == "gaifo"),
+    ("hopper_vgaifoso_gradient_penalty",
+     lambda c: c.discriminator.gradient_penalty == 10.0 and c.algo == "vgaifo-so" and c.env.id == "Hopper-v5"),
     ("walker2d_gaifo_gradient_penalty", lambda c: c.discriminator.gradient_penalty == 10.0 and c.algo == "gaifo"
      and c.env.id == "Walker2d-v5" and c.total_steps == 300_000),
     ("walker2d_gaifo_gradient_penalty_1m", lambda c: c.discriminator.gradient_penalty == 10.0 and c.algo == "gaifo"
