@@ -232,6 +232,13 @@ def test_the_shipped_specs_load_and_plan():
     assert {p.seed for p in true_states if p.archived or p.status is not RunStatus.NEW} >= {0, 1}
 
 
+def _shipped(c: config_mod.TrainConfig, **discriminator) -> config_mod.TrainConfig:
+    """The run's task's shipped config (configs/<task>.toml) with the run's seed and algo, D's keys changed."""
+    shipped = config_mod.load_toml(REPO_ROOT / "configs" / f"{c.env.id.split('-')[0].lower()}.toml")
+    return dataclasses.replace(shipped, seed=c.seed, algo=c.algo,
+                               discriminator=dataclasses.replace(shipped.discriminator, **discriminator))
+
+
 @pytest.mark.parametrize("name, option", [
     ("idp_absorbing", lambda c: c.discriminator.absorbing_state),
     ("idp_fixed_horizon", lambda c: c.env.fixed_horizon),
@@ -243,8 +250,9 @@ def test_the_shipped_specs_load_and_plan():
     ("idp_camera", lambda c: c.env.camera.distance == 2.0 and c.env.camera.lookat == (0.0, 0.0, 0.6)
      and c.algo == "vgaifo-so"),
     # the video baselines' locomotion cells: each task's shipped config, only the algo changed
-    ("visual_baseline_rows", lambda c: c.algo in ("vgaifo", "tcn") and c == dataclasses.replace(
-        config_mod.load_toml(REPO_ROOT / "configs" / f"{c.env.id.split('-')[0].lower()}.toml"), seed=c.seed, algo=c.algo)),
+    ("visual_baseline_rows", lambda c: c.algo in ("vgaifo", "tcn") and c == _shipped(c)),
+    # the penalty's rows: each task's shipped config with only the penalty on
+    ("vgaifoso_gradient_penalty_rows", lambda c: c.algo == "vgaifo-so" and c == _shipped(c, gradient_penalty=10.0)),
     ("idp_gaifo_gradient_penalty", lambda c: c.discriminator.gradient_penalty == 10.0 and c.algo == "gaifo"),
     ("swimmer_vgaifo_gradient_penalty", lambda c: c.discriminator.gradient_penalty == 10.0 and c.algo == "vgaifo"),
     ("idp_vgaifoso_gradient_penalty", lambda c: c.discriminator.gradient_penalty == 10.0 and c.algo == "vgaifo-so"),
