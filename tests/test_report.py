@@ -232,6 +232,9 @@ def test_a_run_read_twice_counts_once_and_a_new_run_joins_the_archive(runs, tmp_
     assert table(again)["gaifo/3"][0] == table(first)["gaifo/3"][0] + 1
     assert [n for n in again.notes if "read twice" in n][0].startswith("8 run(s) were read twice")
     assert len(list((out / ARCHIVE_DIR).rglob("metrics.jsonl"))) == 9
+    # the table names the archive, where the new run now is, as its one source: not the folder it came from
+    made_by = next(line for line in again.results.read_text().splitlines() if line.startswith("Made by"))
+    assert made_by.endswith(f"under: `{out / ARCHIVE_DIR}`.") and str(extra) not in made_by
     # a run's copy and its folder: the one with more rows is kept, here the folder of the longer run
     longer = tmp_path / "longer"
     shutil.copytree(runs / "gaifo-s6", longer)

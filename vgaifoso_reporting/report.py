@@ -718,7 +718,9 @@ def make_report(paths: Sequence[str | Path], out_dir: Path, target: float = 0.95
     for name, why in figures.items():
         if why is not None and (out_dir / name).exists():
             (out_dir / name).unlink()  # a figure from an earlier report of other runs would mislead
-    text = results_markdown(rows, notes, figures, target, [str(p) for p in paths], archived=True)
     archive = write_archive(records, out_dir, {id(r): s.variant for s in series for r in s.runs})
+    # Every run read is in the archive now, so the table names it alone as its source: the same file
+    # as a redraw from the archive, not the run folders the runs were first read from.
+    text = results_markdown(rows, notes, figures, target, [str(archive)], archived=True)
     (out_dir / RESULTS_FILE).write_text(text)
     return Report(out_dir, rows, archive, figures, tuple(notes))
