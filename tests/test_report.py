@@ -399,6 +399,16 @@ def test_the_overview_redraws_the_committed_table_from_the_archives(tmp_path):
     assert out.read_text() == (REPO / "docs" / "results" / OVERVIEW_FILE).read_text()
 
 
+def test_every_committed_report_names_its_own_archive_as_its_one_source():
+    """A committed results.md is drawn from the archive beside it: a header naming a run folder of the
+    machine that drew it would point a reader at data the repository does not hold."""
+    reports = sorted((REPO / "docs" / "results").glob(f"*/{RESULTS_FILE}"))
+    assert len(reports) >= 7
+    for report in reports:
+        made_by = next(line for line in report.read_text().splitlines() if line.startswith("Made by"))
+        assert made_by.endswith(f"under: `docs/results/{report.parent.name}/{ARCHIVE_DIR}`."), report
+
+
 def test_an_overview_cell_is_the_default_at_ten_demos_with_the_largest_budget():
     from vgaifoso_reporting.overview import cell_text, pick_cells
 
