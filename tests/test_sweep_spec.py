@@ -232,11 +232,12 @@ def test_the_shipped_specs_load_and_plan():
     assert {p.seed for p in true_states if p.archived or p.status is not RunStatus.NEW} >= {0, 1}
 
 
-def _shipped(c: config_mod.TrainConfig, **discriminator) -> config_mod.TrainConfig:
-    """The run's task's shipped config (configs/<task>.toml) with the run's seed and algo, D's keys changed."""
+def _shipped(c: config_mod.TrainConfig, **sections: dict) -> config_mod.TrainConfig:
+    """The run's task's shipped config (configs/<task>.toml) with the run's seed and algo, and the given
+    keys of the given sections changed (`discriminator={"gradient_penalty": 10.0}`)."""
     shipped = config_mod.load_toml(REPO_ROOT / "configs" / f"{c.env.id.split('-')[0].lower()}.toml")
-    return dataclasses.replace(shipped, seed=c.seed, algo=c.algo,
-                               discriminator=dataclasses.replace(shipped.discriminator, **discriminator))
+    changed = {name: dataclasses.replace(getattr(shipped, name), **keys) for name, keys in sections.items()}
+    return dataclasses.replace(shipped, seed=c.seed, algo=c.algo, **changed)
 
 
 @pytest.mark.parametrize("name, option", [
@@ -252,7 +253,11 @@ def _shipped(c: config_mod.TrainConfig, **discriminator) -> config_mod.TrainConf
     # the video baselines' locomotion cells: each task's shipped config, only the algo changed
     ("visual_baseline_rows", lambda c: c.algo in ("vgaifo", "tcn") and c == _shipped(c)),
     # the penalty's rows: each task's shipped config with only the penalty on
-    ("vgaifoso_gradient_penalty_rows", lambda c: c.algo == "vgaifo-so" and c == _shipped(c, gradient_penalty=10.0)),
+    ("vgaifoso_gradient_penalty_rows",
+     lambda c: c.algo == "vgaifo-so" and c == _shipped(c, discriminator={"gradient_penalty": 10.0})),
+    # both Hopper options together, nothing else changed
+    ("hopper_vgaifoso_gp_init_log_std", lambda c: c.algo == "vgaifo-so" and c.env.id == "Hopper-v5"
+     and c == _shipped(c, discriminator={"gradient_penalty": 10.0}, ppo={"init_log_std": -0.5})),
     ("idp_gaifo_gradient_penalty", lambda c: c.discriminator.gradient_penalty == 10.0 and c.algo == "gaifo"),
     ("swimmer_vgaifo_gradient_penalty", lambda c: c.discriminator.gradient_penalty == 10.0 and c.algo == "vgaifo"),
     ("idp_vgaifoso_gradient_penalty", lambda c: c.discriminator.gradient_penalty == 10.0 and c.algo == "vgaifo-so"),
