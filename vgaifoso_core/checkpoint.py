@@ -12,17 +12,23 @@ import re
 import tempfile
 import warnings
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-import torch
 
 from .inputs import is_pickle_stream
+
+if TYPE_CHECKING:
+    import torch
+# torch itself is imported where a file is written or read: the command line imports this module for
+# CheckpointError, and its refusals of bad input should not wait seconds for torch.
 
 _NDARRAY = "__ndarray__"
 
 
 def _encode(tree: Any) -> Any:
+    import torch
+
     if isinstance(tree, np.ndarray):
         return {_NDARRAY: torch.from_numpy(tree.copy(order="C"))}  # copy keeps 0-d arrays 0-d
     if isinstance(tree, np.generic):
@@ -55,6 +61,8 @@ def save_checkpoint(path: str | Path, tree: dict) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     for stale in path.parent.glob(f".{path.name}.*.tmp"):
         stale.unlink(missing_ok=True)
+    import torch
+
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
         with os.fdopen(fd, "wb") as f:
@@ -88,6 +96,8 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu", 
     """The tree saved at `path`; CheckpointError if the file is missing, holds pickled objects (refused,
     never run), is unreadable, or lacks a key of `require` (a file of another kind, e.g. a policy.pt where
     a training checkpoint belongs). `fix` ends the messages of damaged files: what the caller can do."""
+    import torch
+
     path = Path(path)
     if not path.is_file():
         raise CheckpointError(f"checkpoint {path} does not exist")

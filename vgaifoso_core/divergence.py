@@ -12,9 +12,12 @@ from __future__ import annotations
 
 import copy
 from collections.abc import Callable
-from typing import Protocol
+from typing import TYPE_CHECKING, Protocol
 
-import torch
+if TYPE_CHECKING:
+    import torch
+# torch is imported by the checks themselves, whose learners have it loaded already: the command line
+# imports this module for TrainingDiverged, and its refusals of bad input should not wait for torch.
 
 
 class NonFiniteUpdate(FloatingPointError):
@@ -36,6 +39,8 @@ SKIPPED = "update_skipped"
 
 def check_finite(what: str, *values: torch.Tensor) -> None:
     """Raise NonFiniteUpdate naming `what` if any of the scalar tensors is NaN or inf."""
+    import torch
+
     for value in values:
         if not torch.isfinite(value).all():
             raise NonFiniteUpdate(f"{what} is not finite ({value.detach().float().cpu().flatten()[:1].item()})")
@@ -43,6 +48,8 @@ def check_finite(what: str, *values: torch.Tensor) -> None:
 
 def gradient_norm(parameters) -> torch.Tensor:
     """Global L2 norm of the parameters' gradients (inf/NaN if any gradient is), without clipping."""
+    import torch
+
     grads = [p.grad.detach().flatten() for p in parameters if p.grad is not None]
     return torch.linalg.vector_norm(torch.cat(grads)) if grads else torch.zeros(())
 
