@@ -237,20 +237,23 @@ def test_to_minari_bad_input_is_one_line(tmp_path):
     assert not (tmp_path / "ds").exists()
 
 
-@pytest.mark.slow
-def test_training_on_minari_made_demos_scores_as_on_our_recording(minari_made, own_recording, tmp_path):
-    """configs/main.toml (VGAIfO-SO, 10 demos, stop at 0.95) on each file, same seed: the same score."""
+def test_training_on_minari_made_demos_is_the_run_on_our_recording(minari_made, own_recording, tmp_path):
+    """configs/main.toml (VGAIfO-SO, 10 demos) for two iterations on each file, same seed: the same run,
+    metric for metric. The files hold the same bytes (the test above); this checks that the trainer reads
+    nothing else from them. Learning from such demos is test_learning's."""
     from vgaifoso_core.trainer import ImitationTrainer
 
     from dataclasses import replace
 
-    cfg = replace(load_toml(REPO / "configs" / "main.toml"), seed=1, total_steps=40_960)
-    scores = {}
+    base = load_toml(REPO / "configs" / "main.toml")
+    cfg = replace(base, seed=1, total_steps=2 * base.env.num_envs * base.ppo.rollout_steps)
+    runs = {}
     for name, path in (("minari", minari_made[0]), ("own", own_recording)):
         video = load_demo_video(path, expect=cfg.env)
         states = load_expert_states(path, video, StatesPurpose.OBSERVER_ANALYSIS)
         summary = ImitationTrainer(cfg, video, states, tmp_path / name, log=lambda _line: None).run()
-        # The stopping evaluation, the steps, and the held-out final evaluation (the reported score).
-        scores[name] = (summary["normalized_return"], summary["env_steps"], summary["final_eval"]["normalized_return"])
-    assert scores["minari"][0] >= 0.95 and scores["minari"][2] >= 0.8, scores
-    assert scores["minari"] == scores["own"], scores
+        lines = [json.loads(line) for line in (tmp_path / name / "metrics.jsonl").read_text().splitlines()]
+        untimed = [{k: v for k, v in line.items() if "time" not in k and "per_s" not in k} for line in lines]
+        runs[name] = (summary["env_steps"], summary["final_eval"]["normalized_return"], untimed)
+    assert runs["minari"][0] == cfg.total_steps and len(runs["minari"][2]) >= 2, runs["minari"][:2]
+    assert runs["minari"] == runs["own"]
