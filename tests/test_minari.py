@@ -237,6 +237,7 @@ def test_to_minari_bad_input_is_one_line(tmp_path):
     assert not (tmp_path / "ds").exists()
 
 
+@pytest.mark.slow
 def test_training_on_minari_made_demos_is_the_run_on_our_recording(minari_made, own_recording, tmp_path):
     """configs/main.toml (VGAIfO-SO, 10 demos) for two iterations on each file, same seed: the same run,
     metric for metric. The files hold the same bytes (the test above); this checks that the trainer reads
