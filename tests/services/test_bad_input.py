@@ -30,7 +30,7 @@ from pathlib import Path
 import msgpack
 import numpy as np
 import pytest
-from conftest import tiny_config
+from conftest import heavy_libraries_loaded_by, tiny_config
 from replay_fixtures import RedisLauncher, redis_launcher, redis_server  # noqa: F401  (pytest fixtures)
 from replay_helpers import PASSWORD, free_port
 
@@ -531,6 +531,12 @@ def check_refusal(case: Case, proc: subprocess.CompletedProcess, argv: list[str]
     ]
     wrong = [why for ok, why in problems if not ok]
     return f"{case.name}: {'; '.join(wrong)}\n{shown}" if wrong else None
+
+
+def test_the_command_line_refuses_without_loading_torch():
+    """The command line loads torch, MuJoCo, Gymnasium and Ray only where a command needs them, so a
+    refusal that needs none of them (a bad flag, a missing file) takes under a second, not several."""
+    assert heavy_libraries_loaded_by("services.cli", {"torch", "mujoco", "ray", "gymnasium"}) == []
 
 
 def test_bad_input_is_refused_with_one_clear_line(tmp_path, ip_demos, tiny_run, private_cache, request):

@@ -4,12 +4,10 @@ from __future__ import annotations
 
 import re
 import socket
-import subprocess
-import sys
 import urllib.request
-from pathlib import Path
 
 import pytest
+from conftest import heavy_libraries_loaded_by
 from prometheus_client.parser import text_string_to_metric_families
 
 from services import metrics as m
@@ -221,7 +219,4 @@ def test_every_key_the_exporter_maps_is_in_the_metrics_schema():
 
 def test_the_exporter_module_stays_light():
     """The dashboard generator and the exporter import it; neither needs torch or MuJoCo loaded."""
-    code = "import sys, services.metrics; print(sorted({'torch', 'mujoco', 'ray'} & set(sys.modules)))"
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
-                         cwd=Path(__file__).resolve().parents[2]).stdout
-    assert out.strip() == "[]"
+    assert heavy_libraries_loaded_by("services.metrics", {"torch", "mujoco", "ray"}) == []
