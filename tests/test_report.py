@@ -233,7 +233,7 @@ def test_a_run_read_twice_counts_once_and_a_new_run_joins_the_archive(runs, tmp_
     assert [n for n in again.notes if "read twice" in n][0].startswith("8 run(s) were read twice")
     assert len(list((out / ARCHIVE_DIR).rglob("metrics.jsonl"))) == 9
     # the table names the archive, where the new run now is, as its one source: not the folder it came from
-    made_by = next(line for line in again.results.read_text().splitlines() if line.startswith("Made by"))
+    made_by = _made_by_line(again.results)
     assert made_by.endswith(f"under: `{out / ARCHIVE_DIR}`.") and str(extra) not in made_by
     # a run's copy and its folder: the one with more rows is kept, here the folder of the longer run
     longer = tmp_path / "longer"
@@ -399,13 +399,18 @@ def test_the_overview_redraws_the_committed_table_from_the_archives(tmp_path):
     assert out.read_text() == (REPO / "docs" / "results" / OVERVIEW_FILE).read_text()
 
 
+def _made_by_line(results: Path) -> str:
+    """The line of a results.md that names the runs it was drawn from."""
+    return next(line for line in results.read_text().splitlines() if line.startswith("Made by"))
+
+
 def test_every_committed_report_names_its_own_archive_as_its_one_source():
     """A committed results.md is drawn from the archive beside it: a header naming a run folder of the
     machine that drew it would point a reader at data the repository does not hold."""
     reports = sorted((REPO / "docs" / "results").glob(f"*/{RESULTS_FILE}"))
     assert len(reports) >= 7
     for report in reports:
-        made_by = next(line for line in report.read_text().splitlines() if line.startswith("Made by"))
+        made_by = _made_by_line(report)
         assert made_by.endswith(f"under: `docs/results/{report.parent.name}/{ARCHIVE_DIR}`."), report
 
 

@@ -27,9 +27,9 @@ _NDARRAY = "__ndarray__"
 
 
 def _encode(tree: Any) -> Any:
-    import torch
-
     if isinstance(tree, np.ndarray):
+        import torch
+
         return {_NDARRAY: torch.from_numpy(tree.copy(order="C"))}  # copy keeps 0-d arrays 0-d
     if isinstance(tree, np.generic):
         return tree.item()
