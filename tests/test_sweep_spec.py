@@ -232,10 +232,14 @@ def test_the_shipped_specs_load_and_plan():
     assert {p.seed for p in true_states if p.archived or p.status is not RunStatus.NEW} >= {0, 1}
 
 
+_SHIPPED_CONFIGS = {"Swimmer-v5": "swimmer", "HalfCheetah-v5": "halfcheetah", "Hopper-v5": "hopper", "Walker2d-v5": "walker2d",
+                    "InvertedPendulum-v5": "inverted_pendulum", "InvertedDoublePendulum-v5": "inverted_double_pendulum"}
+
+
 def _shipped(c: config_mod.TrainConfig, **sections: dict) -> config_mod.TrainConfig:
     """The run's task's shipped config (configs/<task>.toml) with the run's seed and algo, and the given
     keys of the given sections changed (`discriminator={"gradient_penalty": 10.0}`)."""
-    shipped = config_mod.load_toml(REPO_ROOT / "configs" / f"{c.env.id.split('-')[0].lower()}.toml")
+    shipped = config_mod.load_toml(REPO_ROOT / "configs" / f"{_SHIPPED_CONFIGS[c.env.id]}.toml")
     changed = {name: dataclasses.replace(getattr(shipped, name), **keys) for name, keys in sections.items()}
     return dataclasses.replace(shipped, seed=c.seed, algo=c.algo, **changed)
 
@@ -244,6 +248,8 @@ def _shipped(c: config_mod.TrainConfig, **sections: dict) -> config_mod.TrainCon
     ("idp_absorbing", lambda c: c.discriminator.absorbing_state),
     ("idp_fixed_horizon", lambda c: c.env.fixed_horizon),
     ("ip_fixed_horizon", lambda c: c.env.fixed_horizon),
+    ("ip_fixed_horizon_gradient_penalty", lambda c: c.env.fixed_horizon and c == _shipped(
+        c, env={"fixed_horizon": True}, discriminator={"gradient_penalty": 10.0})),
     ("ip_joint", lambda c: c.observer.joint_weight == 0.5 and not c.env.fixed_horizon),
     ("ip_augment", lambda c: c.observer.augment_shift == 4 and not c.env.fixed_horizon),
     ("idp_true_states", lambda c: c.discriminator.imitator_true_states and c.algo == "vgaifo-so"),
