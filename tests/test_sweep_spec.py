@@ -232,8 +232,10 @@ def test_the_shipped_specs_load_and_plan():
     assert {p.seed for p in true_states if p.archived or p.status is not RunStatus.NEW} >= {0, 1}
 
 
-_SHIPPED_CONFIGS = {"Swimmer-v5": "swimmer", "HalfCheetah-v5": "halfcheetah", "Hopper-v5": "hopper", "Walker2d-v5": "walker2d",
-                    "InvertedPendulum-v5": "inverted_pendulum", "InvertedDoublePendulum-v5": "inverted_double_pendulum"}
+# each task's shipped config file, configs/<name>.toml
+_SHIPPED_CONFIGS = {"Swimmer-v5": "swimmer", "HalfCheetah-v5": "halfcheetah", "Hopper-v5": "hopper",
+                    "Walker2d-v5": "walker2d", "InvertedPendulum-v5": "inverted_pendulum",
+                    "InvertedDoublePendulum-v5": "inverted_double_pendulum"}
 
 
 def _shipped(c: config_mod.TrainConfig, **sections: dict) -> config_mod.TrainConfig:
