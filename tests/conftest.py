@@ -85,7 +85,6 @@ def assert_same_tree(a, b, path: str = "tree") -> None:
         assert a == b, path
 
 
-
 def heavy_libraries_loaded_by(module: str, libraries: set[str]) -> list[str]:
     """Which of `libraries` a fresh interpreter has loaded after `import module`: for modules that must
     stay light (an exporter, the command line's refusals), where a stray top-level import costs seconds."""
@@ -93,6 +92,7 @@ def heavy_libraries_loaded_by(module: str, libraries: set[str]) -> list[str]:
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
                          cwd=Path(__file__).resolve().parent.parent).stdout
     return [name for name in out.strip().split(",") if name]
+
 
 _HOLDER = """
 import importlib, sys

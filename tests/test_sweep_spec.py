@@ -250,8 +250,8 @@ def _shipped(c: config_mod.TrainConfig, **sections: dict) -> config_mod.TrainCon
     ("idp_absorbing", lambda c: c.discriminator.absorbing_state),
     ("idp_fixed_horizon", lambda c: c.env.fixed_horizon),
     ("ip_fixed_horizon", lambda c: c.env.fixed_horizon),
-    ("ip_fixed_horizon_gradient_penalty", lambda c: c.env.fixed_horizon and c == _shipped(
-        c, env={"fixed_horizon": True}, discriminator={"gradient_penalty": 10.0})),
+    ("ip_fixed_horizon_gradient_penalty",
+     lambda c: c == _shipped(c, env={"fixed_horizon": True}, discriminator={"gradient_penalty": 10.0})),
     ("ip_joint", lambda c: c.observer.joint_weight == 0.5 and not c.env.fixed_horizon),
     ("ip_augment", lambda c: c.observer.augment_shift == 4 and not c.env.fixed_horizon),
     ("idp_true_states", lambda c: c.discriminator.imitator_true_states and c.algo == "vgaifo-so"),
