@@ -6,7 +6,9 @@ report archives alone.
 Each cell is one report's default config at the poster's demo count (10), from the report whose runs all
 ran their budget (none stopped at a target), then with the largest step budget for it, then the most
 held-out finals, then the most seeds (runs of different reports are never pooled): its held-out final
-(mean, 95% interval), seeds and budget, and the poster's number beside it. Variants and other demo counts stay in their own reports, linked per row.
+(mean, 95% interval), seeds and budget, and the poster's number beside it. Where a smaller budget holds
+more seeds, that row follows in the same cell, so a first seed at 1M does not hide five at 300k.
+Variants and other demo counts stay in their own reports, linked per row.
 """
 
 from __future__ import annotations
@@ -42,36 +44,61 @@ def _rank(row: TableRow) -> tuple[bool, int, int, int]:
     return row.stopped == 0, max(row.series.budgets), n - row.not_held_out, n
 
 
+def _candidates(rows: Sequence[TableRow]) -> dict[tuple[str, str], list[TableRow]]:
+    """Per (env, algo): the default-config rows at the poster's demo count that have a final."""
+    out: dict[tuple[str, str], list[TableRow]] = {}
+    for r in rows:
+        s = r.series
+        if s.default_config and s.num_demos == PAPER_NUM_DEMOS and r.final is not None:
+            out.setdefault((s.env, s.algo), []).append(r)
+    return out
+
+
 def pick_cells(rows: Sequence[TableRow]) -> dict[tuple[str, str], TableRow]:
     """Per (env, algo): the default-config row at the poster's demo count that ranks first (`_rank`).
     Each row is one report's: runs of different reports (other code, other days) are never pooled."""
-    cells: dict[tuple[str, str], TableRow] = {}
-    for r in rows:
-        s = r.series
-        if not s.default_config or s.num_demos != PAPER_NUM_DEMOS or r.final is None:
-            continue
-        key = (s.env, s.algo)
-        if key not in cells or _rank(r) > _rank(cells[key]):
-            cells[key] = r
-    return cells
+    return {key: max(rs, key=_rank) for key, rs in _candidates(rows).items()}
 
 
-def cell_text(row: TableRow | None, env: str, algo: str, source: str | None = None) -> str:
+def pick_more_seeded(rows: Sequence[TableRow], cells: dict[tuple[str, str], TableRow]) -> dict[tuple[str, str], TableRow]:
+    """Per cell: the row at a smaller budget with more seeds, where there is one (the most seeds, then the
+    largest budget), so that a cell showing two seeds at 1M also shows the five at 300k beside it."""
+    out = {}
+    for key, rs in _candidates(rows).items():
+        cell = cells[key]
+        wider = [r for r in rs if r.stopped == 0 and max(r.series.budgets) < max(cell.series.budgets)
+                 and len(r.series.runs) > len(cell.series.runs)]
+        if wider:
+            out[key] = max(wider, key=lambda r: (len(r.series.runs), max(r.series.budgets)))
+    return out
+
+
+def _seeds_text(row: TableRow) -> str:
+    s = row.series
+    n, seeds = len(s.runs), len({r.seed for r in s.runs})
+    return f"{n} seed{'s' if n != 1 else ''}" if seeds == n else f"{n} runs of {seeds} seeds"
+
+
+def cell_text(row: TableRow | None, env: str, algo: str, source: str | None = None,
+              also: TableRow | None = None, also_source: str | None = None) -> str:
+    """A cell: its row's final, seeds, budget and report, then `also` (a smaller budget's row with more
+    seeds) after a semicolon, then the poster's number."""
     paper = paper_number(env, algo, PAPER_NUM_DEMOS)
     poster = f" (poster {paper.label()})" if paper else ""
     if row is None:
         return f"no archived run{poster}"
     s = row.series
-    n, seeds = len(s.runs), len({r.seed for r in s.runs})
-    runs = f"{n} seed{'s' if n != 1 else ''}" if seeds == n else f"{n} runs of {seeds} seeds"
-    parts = [fmt_interval(row.final), runs, _budget(max(s.budgets))]
+    parts = [fmt_interval(row.final), _seeds_text(row), _budget(max(s.budgets))]
     if row.not_held_out:
         parts.append(f"‡{row.not_held_out}")
     if row.stopped:
         parts.append(f"stopped at the target {row.stopped}/{len(s.runs)}")
     if source:
         parts.append(f"[{source}]({source}/{RESULTS_FILE})")
-    return " · ".join(parts) + poster
+    text = " · ".join(parts)
+    if also is not None:
+        text += "; " + cell_text(also, env, algo, also_source).removesuffix(poster)
+    return text + poster
 
 
 def overview_markdown(rows: dict[str, list[TableRow]]) -> str:
@@ -79,6 +106,7 @@ def overview_markdown(rows: dict[str, list[TableRow]]) -> str:
     source = {id(r): name for name, rs in rows.items() for r in rs}
     every = [r for rs in rows.values() for r in rs]
     cells = pick_cells(every)
+    more_seeded = pick_more_seeded(every, cells)
     sources = {env: sorted(name for name, rs in rows.items() if any(r.series.env == env for r in rs))
                for env in {r.series.env for r in every}}
     header = ["task", *COLUMNS, "reports"]
@@ -88,7 +116,8 @@ def overview_markdown(rows: dict[str, list[TableRow]]) -> str:
         "Drawn by `vgaifoso report THIS_FOLDER --overview --out THIS_FOLDER` from the report archives "
         f"(`*/{ARCHIVE_DIR}/`) committed beside this file, and nothing else. Each cell: the default config with "
         f"{PAPER_NUM_DEMOS} video demos, from runs that ran their whole budget where an archive holds such, at the "
-        "largest step budget, its held-out final normalized "
+        "largest step budget (where a smaller budget holds more seeds, its cell follows after a semicolon), its "
+        "held-out final normalized "
         "return (0 = uniform random actions, 1 = the demonstrations; mean and 95% Student-t interval over seeds), the "
         "seeds and the budget. ‡k: k runs predate the held-out final evaluation, and their last periodic evaluation "
         "stands in; *stopped at the target*: runs that ended at their first evaluation at or above 0.95, so short of "
@@ -102,7 +131,10 @@ def overview_markdown(rows: dict[str, list[TableRow]]) -> str:
     ]
     for env in TASKS:
         links = ", ".join(f"[{name}]({name}/{RESULTS_FILE})" for name in sources.get(env, [])) or "-"
-        texts = [cell_text(cells.get((env, algo)), env, algo, source.get(id(cells.get((env, algo))))) for algo in COLUMNS]
+        texts = []
+        for algo in COLUMNS:
+            cell, also = cells.get((env, algo)), more_seeded.get((env, algo))
+            texts.append(cell_text(cell, env, algo, source.get(id(cell)), also, source.get(id(also))))
         lines.append("| " + " | ".join([env, *texts, links]) + " |")
     others = sorted({r.series.env for r in every} - set(TASKS))
     if others:
