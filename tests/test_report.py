@@ -443,7 +443,7 @@ def test_an_overview_cell_is_the_default_at_ten_demos_with_the_largest_budget():
     half = T975[1] * np.std([0.9, 0.7], ddof=1) / math.sqrt(2)
     assert cell_text(cell, "Swimmer-v5", "gaifo") == f"0.800 [{0.8 - half:.3f}, {0.8 + half:.3f}] · 2 seeds · 1M (poster 0.97)"
     rows = [table_row(s, 0.95) for s in group_runs(short + long + variant + few_demos)]
-    also = pick_more_seeded(rows, pick_cells(rows))[("Swimmer-v5", "gaifo")]
+    also = pick_more_seeded(rows)[("Swimmer-v5", "gaifo")]
     assert [r.config.total_steps for r in also.series.runs] == [300_000] * 3
     half3 = T975[2] * np.std([0.2, 0.4, 0.6], ddof=1) / math.sqrt(3)
     assert cell_text(cell, "Swimmer-v5", "gaifo", "a", also, "b") == (
@@ -451,7 +451,7 @@ def test_an_overview_cell_is_the_default_at_ten_demos_with_the_largest_budget():
         f"0.400 [{0.4 - half3:.3f}, {0.4 + half3:.3f}] · 3 seeds · 300k · [b](b/results.md) (poster 0.97)")
     # with as many seeds at the larger budget, nothing follows
     even = [table_row(s, 0.95) for s in group_runs(short[:2] + long)]
-    assert pick_more_seeded(even, pick_cells(even)) == {}
+    assert pick_more_seeded(even) == {}
     assert cell_text(None, "Swimmer-v5", "control-constant") == "no archived run"
 
 

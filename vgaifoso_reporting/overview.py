@@ -60,45 +60,45 @@ def pick_cells(rows: Sequence[TableRow]) -> dict[tuple[str, str], TableRow]:
     return {key: max(rs, key=_rank) for key, rs in _candidates(rows).items()}
 
 
-def pick_more_seeded(rows: Sequence[TableRow], cells: dict[tuple[str, str], TableRow]) -> dict[tuple[str, str], TableRow]:
-    """Per cell: the row at a smaller budget with more seeds, where there is one (the most seeds, then the
-    largest budget), so that a cell showing two seeds at 1M also shows the five at 300k beside it."""
+def pick_more_seeded(rows: Sequence[TableRow]) -> dict[tuple[str, str], TableRow]:
+    """Per (env, algo): the row at a budget smaller than its cell's (`pick_cells`) that holds more seeds,
+    where there is one (the most seeds, then the largest budget), so that a cell showing two seeds at 1M
+    also shows the five at 300k beside it."""
     out = {}
     for key, rs in _candidates(rows).items():
-        cell = cells[key]
-        wider = [r for r in rs if r.stopped == 0 and max(r.series.budgets) < max(cell.series.budgets)
-                 and len(r.series.runs) > len(cell.series.runs)]
+        lead = max(rs, key=_rank)
+        wider = [r for r in rs if r.stopped == 0 and max(r.series.budgets) < max(lead.series.budgets)
+                 and len(r.series.runs) > len(lead.series.runs)]
         if wider:
             out[key] = max(wider, key=lambda r: (len(r.series.runs), max(r.series.budgets)))
     return out
 
 
-def _seeds_text(row: TableRow) -> str:
+def _row_text(row: TableRow, source: str | None) -> str:
+    """One row's part of a cell: its final, seeds, budget, marks and report link."""
     s = row.series
     n, seeds = len(s.runs), len({r.seed for r in s.runs})
-    return f"{n} seed{'s' if n != 1 else ''}" if seeds == n else f"{n} runs of {seeds} seeds"
-
-
-def cell_text(row: TableRow | None, env: str, algo: str, source: str | None = None,
-              also: TableRow | None = None, also_source: str | None = None) -> str:
-    """A cell: its row's final, seeds, budget and report, then `also` (a smaller budget's row with more
-    seeds) after a semicolon, then the poster's number."""
-    paper = paper_number(env, algo, PAPER_NUM_DEMOS)
-    poster = f" (poster {paper.label()})" if paper else ""
-    if row is None:
-        return f"no archived run{poster}"
-    s = row.series
-    parts = [fmt_interval(row.final), _seeds_text(row), _budget(max(s.budgets))]
+    runs = f"{n} seed{'s' if n != 1 else ''}" if seeds == n else f"{n} runs of {seeds} seeds"
+    parts = [fmt_interval(row.final), runs, _budget(max(s.budgets))]
     if row.not_held_out:
         parts.append(f"‡{row.not_held_out}")
     if row.stopped:
         parts.append(f"stopped at the target {row.stopped}/{len(s.runs)}")
     if source:
         parts.append(f"[{source}]({source}/{RESULTS_FILE})")
-    text = " · ".join(parts)
-    if also is not None:
-        text += "; " + cell_text(also, env, algo, also_source).removesuffix(poster)
-    return text + poster
+    return " · ".join(parts)
+
+
+def cell_text(row: TableRow | None, env: str, algo: str, source: str | None = None,
+              also: TableRow | None = None, also_source: str | None = None) -> str:
+    """A cell: its row, then `also` (a smaller budget's row with more seeds) after a semicolon, then the
+    poster's number."""
+    paper = paper_number(env, algo, PAPER_NUM_DEMOS)
+    poster = f" (poster {paper.label()})" if paper else ""
+    if row is None:
+        return f"no archived run{poster}"
+    texts = [_row_text(row, source)] + ([_row_text(also, also_source)] if also is not None else [])
+    return "; ".join(texts) + poster
 
 
 def overview_markdown(rows: dict[str, list[TableRow]]) -> str:
@@ -106,7 +106,7 @@ def overview_markdown(rows: dict[str, list[TableRow]]) -> str:
     source = {id(r): name for name, rs in rows.items() for r in rs}
     every = [r for rs in rows.values() for r in rs]
     cells = pick_cells(every)
-    more_seeded = pick_more_seeded(every, cells)
+    more_seeded = pick_more_seeded(every)
     sources = {env: sorted(name for name, rs in rows.items() if any(r.series.env == env for r in rs))
                for env in {r.series.env for r in every}}
     header = ["task", *COLUMNS, "reports"]
