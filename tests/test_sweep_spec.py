@@ -279,7 +279,7 @@ def _shipped(c: config_mod.TrainConfig, **sections: dict) -> config_mod.TrainCon
     ("walker2d_gaifo_gradient_penalty_1m", lambda c: c.discriminator.gradient_penalty == 10.0 and c.algo == "gaifo"
      and c.env.id == "Walker2d-v5" and c.total_steps == 1_000_000),
     ("hopper_init_log_std", lambda c: c.ppo.init_log_std == -0.5 and c.env.id == "Hopper-v5"),
-    ("walker2d_1m", lambda c: c.algo in ("vgaifo-so", "control-constant") and c.env.id == "Walker2d-v5"
+    ("walker2d_1m", lambda c: c.algo in ("vgaifo-so", "gaifo", "control-constant") and c.env.id == "Walker2d-v5"
      and c == dataclasses.replace(_shipped(c), total_steps=1_000_000)),
     ("walker2d_init_log_std", lambda c: c.algo == "vgaifo-so" and c.env.id == "Walker2d-v5"
      and c == _shipped(c, ppo={"init_log_std": -0.5})),
