@@ -251,7 +251,9 @@ class MetricsExporter:
         leave their metric as it was, non-finite counts and times are dropped (a counter must not go
         NaN). Running totals such as `env_steps` advance their counter by the difference to the
         value seen last; the first value counts whole, so the counter equals the run's total even
-        after a resume; a smaller value (a restore to an older checkpoint) only resets the baseline."""
+        after a resume; a smaller value (a restore to an older checkpoint) only resets the baseline.
+        The rollout throughput needs this iteration's steps: known from the first iteration of a fresh
+        run on, and from the second record after a resume (whose first total spans many iterations)."""
         values = {k: v for k, v in ((k, _as_float(v)) for k, v in metrics.items()) if v is not None}
         with self._lock:
             steps_delta: float | None = None
@@ -263,8 +265,8 @@ class MetricsExporter:
                 delta = value if last is None else max(value - last, 0.0)
                 self._last_cumulative[key] = value
                 self._child(name, **labels).inc(delta)
-                if key == "env_steps" and last is not None and value >= last:
-                    steps_delta = delta
+                if key == "env_steps" and (value >= last if last is not None else values.get("iteration") == 1):
+                    steps_delta = delta  # a fresh run's first total is its first iteration's steps
         for key, (name, labels) in _PER_ITERATION_COUNTERS.items():
             value = values.get(key)
             if value is not None and math.isfinite(value) and value >= 0:

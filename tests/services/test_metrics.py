@@ -111,6 +111,23 @@ def test_scrape_after_two_iterations(exporter):
     assert s[key(m.ROLLOUT_THROUGHPUT)] == pytest.approx(256 / 4.0)
 
 
+def test_rollout_throughput_from_the_first_iteration_of_a_fresh_run():
+    """A job whose exporter is scraped once, after its first iteration, still shows a rate; a resumed
+    run's first record (a total over many iterations) shows none until its second."""
+    fresh, resumed = MetricsExporter(**RUN), MetricsExporter(**RUN)
+    try:
+        fresh.record_iteration(iteration_dict(env_steps=256, iteration=1))
+        assert scrape(fresh.start_http())[key(m.ROLLOUT_THROUGHPUT)] == pytest.approx(256 / 2.0)
+        resumed.record_iteration(iteration_dict(env_steps=5 * 256, iteration=5))
+        port = resumed.start_http()
+        assert key(m.ROLLOUT_THROUGHPUT) not in scrape(port)
+        resumed.record_iteration(iteration_dict(env_steps=6 * 256, iteration=6) | {"time_rollout_s": 4.0})
+        assert scrape(port)[key(m.ROLLOUT_THROUGHPUT)] == pytest.approx(256 / 4.0)
+    finally:
+        fresh.stop()
+        resumed.stop()
+
+
 def test_engine_keys_reach_their_metrics(exporter):
     """The Ray engine's per-iteration keys: running totals become counters, the rest gauges."""
     base = {"env_steps": 512, "iteration": 1, "policy_version": 1, "worker_0_version_lag": 1,
