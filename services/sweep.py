@@ -6,6 +6,9 @@ Whole runs are the unit of parallelism: on Ray (a local one by default, or `--ad
 $RAY_ADDRESS) each run is a task of `cpus_per_run` CPUs (and `gpus_per_run` GPUs) that runs the
 train command as a subprocess, at most as many at once as the cluster fits (`--parallel N` caps
 it); `--serial` runs them one after another from this process, without Ray.
+A grid with engine = "ray" trains each of its runs on the Ray engine instead, the run a Ray job of its
+own that takes the machine (or joins the cluster): those go one at a time, after the others, once the
+sweep's own Ray is down.
 
 A rerun of the same spec skips complete runs (summary.json), resumes interrupted ones
 (checkpoint.pt without summary.json) with `vgaifoso train --resume`, and starts the rest, but for
@@ -53,16 +56,20 @@ def _say(line: str) -> None:
 # -- one run -------------------------------------------------------------------------------------
 
 
-def train_argv(run: PlannedRun, demos: Path | None) -> list[str]:
-    """The command that starts or resumes this run (resumed in the engine mode it ran in)."""
+def train_argv(run: PlannedRun, demos: Path | None, address: str | None = None) -> list[str]:
+    """The command that starts or resumes this run on its engine (a resumed one: the engine it ran on);
+    `address`: the Ray cluster a run on the Ray engine joins (None: $RAY_ADDRESS, else a local Ray)."""
     program = [sys.executable, "-m", "services.cli"]
+    workers, envs_per_worker = run.ray_layout or (None, None)
+    on_ray = run.engine == "ray"
+    engine = [("--address", address), ("--workers", workers), ("--envs-per-worker", envs_per_worker)] if on_ray else []
+    switches = [] if on_ray else ["--serial"]
     if run.status is RunStatus.INTERRUPTED:
-        return train_command(program, [("--resume", run.run_dir)],
-                             switches=["--serial"] if run.engine in (None, "serial") else [])
+        return train_command(program, [("--resume", run.run_dir), *engine], switches=switches)
     if demos is None:
         raise ValueError(f"{run.name}: no demo file")
     return train_command(program, [("--config", run.run_dir / SWEEP_CONFIG_FILE), ("--demos", demos),
-                                   ("--out", run.run_dir)], switches=["--serial"])
+                                   ("--out", run.run_dir), *engine], switches=switches)
 
 
 def _die_with_parent() -> None:  # pragma: no cover - runs in the child between fork and exec
@@ -183,13 +190,13 @@ def _summary_numbers(run_dir: Path) -> tuple[float | None, float, str]:
     return norm, float(wall) if isinstance(wall, (int, float)) else math.nan, what
 
 
-def prepare(jobs: Sequence[Job], log: Callable[[str], None]) -> None:
+def prepare(jobs: Sequence[Job], log: Callable[[str], None], address: str | None = None) -> None:
     """Give each run to start its config file and demo file; runs to resume need neither.
 
     The shipped expert's demos are recorded here, once per env and frame setup, before any run
     starts (runs starting together would otherwise wait on each other's recording, in turn on the
     cache's lock), and each env's random return is measured into the cache for the same reason. A run
-    whose demos cannot be had fails alone."""
+    whose demos cannot be had fails alone. `address`: the Ray cluster the runs on the Ray engine join."""
     from vgaifoso_cli.commands import default_demos
     from vgaifoso_core.evaluation import random_return
 
@@ -205,7 +212,7 @@ def prepare(jobs: Sequence[Job], log: Callable[[str], None]) -> None:
             except Exception as exc:  # noqa: BLE001 - the runs on this env will fail and say why
                 log(f"could not measure the random return of {run.env}: {exc}")
         if run.status is RunStatus.INTERRUPTED:
-            job.argv = train_argv(run, None)
+            job.argv = train_argv(run, None, address)
             continue
         demos: Path | Exception | None = run.demos
         if demos is None:
@@ -227,7 +234,7 @@ def prepare(jobs: Sequence[Job], log: Callable[[str], None]) -> None:
             moved = RunFolder(run.run_dir).move_aside_partial()
             log(f"{run.name}: killed before its first checkpoint; its metrics moved to {moved.name}, starting over")
         (run.run_dir / SWEEP_CONFIG_FILE).write_text(config_mod.to_toml(run.config))
-        job.argv = train_argv(run, demos)
+        job.argv = train_argv(run, demos, address)
 
 
 def run_serial(jobs: Sequence[Job], on_start: Callable[[Job], None], on_finish: Callable[[Job, dict], None]) -> None:
@@ -310,6 +317,10 @@ def _was(run: PlannedRun) -> str:
     return "archived" if run.archived is not None else run.status.value
 
 
+def _layout(run: PlannedRun) -> str:
+    return "" if run.ray_layout is None else f", {run.ray_layout[0]} workers x {run.ray_layout[1]} envs"
+
+
 def _table(jobs: Sequence[Job]) -> list[str]:
     lines = ["| run | was | outcome | wall time | normalized return (held-out final where recorded) |",
              "|---|---|---|---|---|"]
@@ -338,7 +349,9 @@ def run_sweep(spec: SweepSpec, serial: bool = False, address: str | None = None,
     if dry_run:
         for job in jobs:
             log(f"[{job.index:>{len(str(total))}}/{total}] {_was(job.run):<11} {job.run.name}"
-                + (f" (as {job.run.archived})" if job.run.archived is not None else ""))
+                + (f" (as {job.run.archived})" if job.run.archived is not None else "")
+                + (f" (on the Ray engine{_layout(job.run)})" if job.run.engine == "ray" and job.run.archived is None
+                   and job.run.status in (RunStatus.NEW, RunStatus.INTERRUPTED, RunStatus.PARTIAL) else ""))
         return jobs
     tag = lambda job: f"[{job.index:>{len(str(total))}}/{total}]"  # noqa: E731
     todo = []
@@ -377,18 +390,23 @@ def run_sweep(spec: SweepSpec, serial: bool = False, address: str | None = None,
             job.error = result.get("error") or f"exit status {result.get('rc')}"
             log(f"{tag(job)} FAILED   {job.run.name} after {job.wall_s:.0f} s ({job.error}); log: {job.log}")
 
-    with SweepLock(spec.root), (ray_session(address, spec, parallel, log) if todo and not serial
-                                else contextlib.nullcontext()) as cap:
+    # Runs on the serial engine share the sweep's Ray (or its process); each run on the Ray engine is a
+    # Ray job of its own, so those go one at a time from this process once the sweep's Ray is down.
+    lanes = [j for j in todo if j.run.engine == "serial"]
+    with SweepLock(spec.root):
         try:
-            prepare(todo, log)
-            for job in todo:
-                if job.outcome == "failed":
-                    log(f"{tag(job)} FAILED   {job.run.name}: {job.error}")
-            runnable = [j for j in todo if j.outcome != "failed"]
-            if serial:
-                run_serial(runnable, on_start, on_finish)
-            elif runnable:
-                run_on_ray(runnable, on_start, on_finish, spec, cap)
+            with (ray_session(address, spec, parallel, log) if lanes and not serial
+                  else contextlib.nullcontext()) as cap:
+                prepare(todo, log, address)
+                for job in todo:
+                    if job.outcome == "failed":
+                        log(f"{tag(job)} FAILED   {job.run.name}: {job.error}")
+                runnable = [j for j in lanes if j.outcome != "failed"]
+                if serial:
+                    run_serial(runnable, on_start, on_finish)
+                elif runnable:
+                    run_on_ray(runnable, on_start, on_finish, spec, cap)
+            run_serial([j for j in todo if j.run.engine == "ray" and j.outcome != "failed"], on_start, on_finish)
         finally:
             for job in todo:
                 if job.outcome == "running":
@@ -429,7 +447,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     sw = subparsers.add_parser("sweep", help="run a grid of trainings (algos x envs x demos x seeds), skipping "
                                              "complete runs and resuming interrupted ones")
     sw.add_argument("spec", metavar="SPEC.toml", help="sweep spec (format: docs/experiments.md)")
-    sw.add_argument("--serial", action="store_true", help="run the runs one by one from this process, without Ray")
+    sw.add_argument("--serial", action="store_true", help="run the runs one by one from this process, without Ray "
+                                                          "(but for those a grid puts on the Ray engine)")
     sw.add_argument("--address", help="Ray cluster to join (default: $RAY_ADDRESS, else a local Ray)")
     sw.add_argument("--parallel", type=inputs.integer(1, 100_000), metavar="N", help="at most N runs at once (default: what the cluster holds)")
     sw.add_argument("--dry-run", action="store_true", help="print the plan (what would be skipped, resumed, started) and stop")

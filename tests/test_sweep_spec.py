@@ -104,6 +104,21 @@ def test_grids_are_a_union_taking_missing_lists_from_the_top_level(files):
     assert defaults.points() == [("Hopper-v5", "tcn", 10, 0)]
 
 
+def test_a_grid_says_which_engine_its_runs_train_on(files):
+    """Each point trains as the first grid naming it says; on Ray its workers share the config's num_envs."""
+    spec = parse_spec({
+        "root": "r", "envs": ["InvertedPendulum-v5"], "workers": 2,
+        "grid": [{"algos": ["vgaifo-so"], "engine": "ray"}, {"algos": ["vgaifo-so", "gaifo"], "seeds": [0, 1]},
+                 {"algos": ["tcn"], "engine": "ray", "workers": 4}],
+        "overrides": {"env": {"num_envs": 8}},
+    }, cwd=files)
+    planned = {(p.algo, p.seed): (p.engine, p.ray_layout) for p in plan_runs(spec)}
+    assert planned == {("vgaifo-so", 0): ("ray", (2, 4)), ("vgaifo-so", 1): ("serial", None),
+                       ("gaifo", 0): ("serial", None), ("gaifo", 1): ("serial", None), ("tcn", 0): ("ray", (4, 2))}
+    assert all(p.engine == "serial" for p in plan_runs(parse_spec({"root": "r", "algos": ["gaifo"],
+                                                                   "envs": ["Hopper-v5"]}, cwd=files)))
+
+
 @pytest.mark.parametrize("table,words", [
     ({"algoz": ["gaifo"]}, ["unknown key 'algoz'", "valid keys"]),
     ({"algos": "gaifo"}, ["'algos'", "must be a list"]),
@@ -134,6 +149,12 @@ def test_grids_are_a_union_taking_missing_lists_from_the_top_level(files):
     ({"env_overrides": {"InvertedPendulum-v5": 3}}, ["'env_overrides'", "one table per env"]),
     ({"grid": [{"algos": ["gaifo"], "seed": [1]}]}, ["'grid[0].seed'"]),
     ({"grid": {"algos": ["gaifo"]}}, ["'grid'", "array of tables"]),
+    ({"engine": "gpu"}, ["'engine'", "one of serial, ray", "'gpu'"]),
+    ({"grid": [{"engine": "ray", "workers": 0}]}, ["'grid[0].workers'", "in [1, 4096]"]),
+    ({"workers": 2}, ["'workers'", "engine = \"serial\"", "add engine = \"ray\""]),
+    ({"grid": [{"workers": 2}]}, ["'grid[0].workers'", "engine = \"serial\""]),
+    ({"engine": "ray", "workers": 3}, ["'workers'", "3 Ray workers", "env.num_envs = 4", "divisor of 4"]),
+    ({"grid": [{}, {"engine": "ray", "workers": 5}]}, ["'grid[1].workers'", "5 Ray workers"]),
 ])
 def test_bad_specs_are_refused_with_the_key_named(files, table, words):
     base = {"root": "r", "algos": ["gaifo"], "envs": ["InvertedPendulum-v5"]}
@@ -212,7 +233,8 @@ def test_the_shipped_specs_load_and_plan():
     results = plan_runs(load_spec(REPO_ROOT / "configs" / "sweeps" / "cpu_swimmer_hopper.toml", cwd=REPO_ROOT))
     by_env = {env: sorted((p.algo, p.num_demos, p.seed) for p in results if p.env == env)
               for env in ("Swimmer-v5", "Hopper-v5")}
-    assert by_env["Swimmer-v5"] == sorted([(a, 10, s) for a in ALGORITHMS for s in (0, 1, 2)]
+    assert by_env["Swimmer-v5"] == sorted([(a, 10, s) for a in ALGORITHMS
+                                           for s in ((0, 1, 2) if a in ("vgaifo", "tcn") else range(5))]
                                           + [(a, k, 0) for a in ("vgaifo-so", "gaifo") for k in (1, 5, 20)])
     assert by_env["Hopper-v5"] == sorted((a, 10, s) for a in ("gaifo", "vgaifo-so", "control-constant", "control-untrained-d")
                                          for s in (0, 1, 2))
@@ -339,7 +361,14 @@ def test_plan_classifies_real_folders(tmp_path, ip_demos):
     assert [p.status for p in plan] == [RunStatus.COMPLETE, RunStatus.INTERRUPTED, RunStatus.PARTIAL, RunStatus.NEW]
     assert [p.seed for p in plan] == [0, 1, 2, 3]
     assert all(p.config_changes == () for p in plan)
-    assert plan[1].engine is None and plan[0].demos == ip_demos
+    assert plan[1].engine == "serial" and plan[0].demos == ip_demos  # no run.json (trained in-process here)
+    # An interrupted run resumes on the engine its run.json names; on Ray with the grid's layout where
+    # the grid puts it on Ray, else with `vgaifoso train`'s defaults.
+    RunFolder(seed1).write_run_info(ip_demos, "ray", "0" * 64)
+    assert (plan_runs(spec)[1].engine, plan_runs(spec)[1].ray_layout) == ("ray", None)
+    on_ray = plan_runs(parse_spec({**table, "engine": "ray"}))
+    assert [(p.engine, p.ray_layout) for p in on_ray] == [("ray", (2, 1))] * 4
+    RunFolder(seed1).run_file.unlink()
 
     # The spec changed since: a complete run keeps its own config, and the plan says where they differ.
     changed = plan_runs(parse_spec({**table, "total_steps": 1024}))

@@ -35,6 +35,8 @@ LOG_FILE = "train.log"
 """A sweep's run's output."""
 SWEEP_CONFIG_FILE = "sweep_config.toml"
 """The config a sweep wrote for the run it starts."""
+ENGINES = ("serial", "ray")
+"""The engines `vgaifoso train` runs on and records in run.json: one process, or Ray actors."""
 
 
 def replace_text(path: Path, text: str) -> None:
@@ -113,7 +115,7 @@ class RunFolder:
         return json.loads(self.run_file.read_text()) if self.run_file.is_file() else None
 
     def engine(self) -> str | None:
-        """The engine ("serial" or "ray") `vgaifoso train` recorded; None without run.json."""
+        """The engine (one of ENGINES) `vgaifoso train` recorded; None without run.json."""
         info = self.run_info()
         return None if info is None else info.get("engine")
 

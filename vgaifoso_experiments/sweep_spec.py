@@ -1,7 +1,8 @@
 """Sweep specs (a grid of runs in one TOML file) and run planning: which runs are done, interrupted or new.
 
 A spec names lists of algorithms, envs, demo counts and seeds; the sweep runs their cross product, one
-`vgaifoso train --serial` process per run, each in its own folder with a stable name
+`vgaifoso train` process per run (on the serial engine, or on Ray where the spec says engine = "ray"),
+each in its own folder with a stable name
 
     <root>/<env>/<algo>/demos<k>/seed<s>
 
@@ -21,6 +22,9 @@ report archive named in `archives` already holds complete with the very config t
     gpus_per_run = 0.0                #   GPU share lets several runs use one GPU (0.125: eight at once)
     archives = ["docs/results"]       # optional: report archives (or folders holding them) whose complete
                                       #   runs count as done, matched by their whole config
+    engine = "serial"                 # what each run trains on (here or per [[grid]]): "serial" (default,
+                                      #   one process) or "ray", the run's own Ray job of `workers` rollout
+    workers = 2                       #   workers (default 2), each stepping env.num_envs / workers envs
 
     [env_configs]                     # optional: per env, a config file layered on top of `config`
     "Swimmer-v5" = "configs/swimmer.toml"
@@ -35,8 +39,8 @@ report archive named in `archives` already holds complete with the very config t
     epochs = 20
 
     [[grid]]                          # optional, repeatable: when present, the runs are the union of
-    algos = ["control-constant"]      #   these grids; each takes the top-level list for a key it omits
-    num_demos = [10]
+    algos = ["control-constant"]      #   these grids; each takes the top-level value for a key it omits
+    num_demos = [10]                  #   (a point in two grids runs once, as the first one says)
 
 A run's config is built in this order: defaults, `config`, `env_configs[env]`, `overrides`,
 `env_overrides[env]`, then the grid point itself (algo, env id, num_demos, seed) and `total_steps`.
@@ -57,7 +61,7 @@ from vgaifoso_core import config as config_mod
 from vgaifoso_core.algorithms import ALGORITHMS
 from vgaifoso_core.config import RANGES, ConfigError, Range, TrainConfig, read_toml
 from vgaifoso_core.paths import safe_name
-from vgaifoso_core.run_folder import CONFIG_FILE, RunFolder, RunStatus
+from vgaifoso_core.run_folder import CONFIG_FILE, ENGINES, RunFolder, RunStatus
 
 from .run_archive import ArchiveError, archived_complete_runs, find_archives
 from .run_lock import busy_pid
@@ -81,7 +85,15 @@ class _Lists:
 
 
 @dataclass(frozen=True)
-class _Scalars(_Lists):
+class _GridKeys(_Lists):
+    """The keys a [[grid]] may set: its lists, and the engine its runs train on."""
+
+    engine: str | None = None
+    workers: int | None = None
+
+
+@dataclass(frozen=True)
+class _Scalars(_GridKeys):
     """Top-level scalar and list keys of a spec."""
 
     root: str | None = None
@@ -104,6 +116,9 @@ class Grid:
     envs: tuple[str, ...]
     num_demos: tuple[int, ...]
     seeds: tuple[int, ...]
+    # What its runs train on (run_folder.ENGINES), and on Ray how many rollout workers share env.num_envs.
+    engine: str = "serial"
+    workers: int = 2
 
     def points(self) -> list[tuple[str, str, int, int]]:
         """(env, algo, num_demos, seed), env-major, in the spec's order."""
@@ -141,11 +156,15 @@ class SweepSpec:
 
     def points(self) -> list[tuple[str, str, int, int]]:
         """Every (env, algo, num_demos, seed) once, in the order the grids give them."""
-        seen: dict[tuple[str, str, int, int], None] = {}
+        return list(self.grid_of_points())
+
+    def grid_of_points(self) -> dict[tuple[str, str, int, int], Grid]:
+        """Every point with the first grid that names it, which says how it trains."""
+        seen: dict[tuple[str, str, int, int], Grid] = {}
         for grid in self.grids:
             for point in grid.points():
-                seen.setdefault(point, None)
-        return list(seen)
+                seen.setdefault(point, grid)
+        return seen
 
     @property
     def envs(self) -> tuple[str, ...]:
@@ -209,6 +228,18 @@ def _check_lists(lists: _Lists, where: str) -> None:
                 raise SpecError(f"key '{where}{name}' must hold values {rng.describe()}, got {value}")
 
 
+def _check_engine(keys: _GridKeys, where: str) -> None:
+    if keys.engine is not None and keys.engine not in ENGINES:
+        raise SpecError(f"key '{where}engine' must be one of {', '.join(ENGINES)}, got {keys.engine!r}")
+    if keys.workers is not None and not 1 <= keys.workers <= 4096:
+        raise SpecError(f"key '{where}workers' must be an integer in [1, 4096], got {keys.workers}")
+
+
+def _workers_without_ray(where: str, engine: str) -> None:
+    raise SpecError(f"key '{where}workers' sets the Ray engine's rollout workers; these runs train on engine = "
+                    f"\"{engine}\": add engine = \"ray\" or drop it")
+
+
 def parse_spec(table: dict[str, Any], cwd: Path | None = None, source: Path | None = None) -> SweepSpec:
     """A spec from its TOML table (see the module docstring for the keys)."""
     cwd = Path.cwd() if cwd is None else Path(cwd)
@@ -217,6 +248,7 @@ def parse_spec(table: dict[str, Any], cwd: Path | None = None, source: Path | No
         raise SpecError(f"unknown key '{unknown[0]}'; valid keys: {', '.join(_SPEC_KEYS)}")
     top: _Scalars = config_mod._build(_Scalars, {k: v for k, v in table.items() if k not in _TABLE_KEYS})
     _check_lists(top, "")
+    _check_engine(top, "")
     if top.root is None:
         raise SpecError("key 'root' is required: the folder the run folders go to")
     for key, value, rng in (("total_steps", top.total_steps, RANGES["total_steps"]),
@@ -231,13 +263,20 @@ def parse_spec(table: dict[str, Any], cwd: Path | None = None, source: Path | No
     grids = []
     for i, raw in enumerate(raw_grids or [{}]):
         where = f"grid[{i}]." if raw_grids else ""
-        part: _Lists = config_mod._build(_Lists, raw, prefix=where)
+        part: _GridKeys = config_mod._build(_GridKeys, raw, prefix=where)
         _check_lists(part, where)
+        _check_engine(part, where)
         algos, envs = part.algos or top.algos, part.envs or top.envs
         for name, value in (("algos", algos), ("envs", envs)):
             if not value:
                 raise SpecError(f"key '{name}' is required (at the top level, or in every [[grid]])")
-        grids.append(Grid(algos, envs, part.num_demos or top.num_demos or (10,), part.seeds or top.seeds or (0,)))
+        engine = part.engine or top.engine or "serial"
+        if part.workers is not None and engine != "ray":
+            _workers_without_ray(where, engine)
+        grids.append(Grid(algos, envs, part.num_demos or top.num_demos or (10,), part.seeds or top.seeds or (0,),
+                          engine, part.workers or top.workers or 2))
+    if top.workers is not None and all(g.engine != "ray" for g in grids):
+        _workers_without_ray("", "serial")
     all_envs = {e for g in grids for e in g.envs}
 
     def resolve(p: str) -> Path:
@@ -288,6 +327,12 @@ def parse_spec(table: dict[str, Any], cwd: Path | None = None, source: Path | No
     # Build one config per env now, so a bad override or file fails before anything runs.
     for env in spec.envs:
         run_config(spec, env, grids[0].algos[0], grids[0].num_demos[0], grids[0].seeds[0])
+    for i, g in enumerate(grids):
+        for env in g.envs if g.engine == "ray" else ():
+            num_envs = run_config(spec, env, g.algos[0], g.num_demos[0], g.seeds[0]).env.num_envs
+            if num_envs % g.workers:
+                raise SpecError(f"key '{f'grid[{i}].' if raw_grids else ''}workers': {g.workers} Ray workers cannot "
+                                f"share {env}'s env.num_envs = {num_envs} evenly; choose a divisor of {num_envs}")
     return spec
 
 
@@ -357,8 +402,11 @@ class PlannedRun:
     # The spec's demo file for this env, or None for the shipped expert's cached recording.
     demos: Path | None
     status: RunStatus
-    # For an interrupted run: the engine it ran on (run.json), which its resume must use.
-    engine: str | None = None
+    # What it trains on (run_folder.ENGINES): an interrupted run, the engine it ran on (run.json), which
+    # its resume must use; any other, its grid's.
+    engine: str = "serial"
+    # On Ray where its grid says so: (rollout workers, envs each); None leaves `vgaifoso train`'s defaults.
+    ray_layout: tuple[int, int] | None = None
     # Where the folder's saved config differs from the spec's (the folder's wins: it is skipped or resumed as is).
     config_changes: tuple[str, ...] = ()
     # For a running run: the pid of the process holding its folder (-1: it could not be told).
@@ -394,21 +442,24 @@ def plan_runs(spec: SweepSpec) -> list[PlannedRun]:
     """Every grid point of the spec with its status, in the spec's order."""
     archived = _archived_by_point(spec)
     planned = []
-    for env, algo, k, seed in spec.points():
+    for (env, algo, k, seed), grid in spec.grid_of_points().items():
         run_dir = spec.run_dir(env, algo, k, seed)
         cfg = run_config(spec, env, algo, k, seed)
         holder = busy_pid(run_dir)
         status = RunStatus.RUNNING if holder is not None else RunFolder(run_dir).status()
-        engine, changes = None, ()
+        engine, changes, saved = grid.engine, (), None
         if status in (RunStatus.COMPLETE, RunStatus.INTERRUPTED):
             saved = _saved_config(run_dir)
             changes = tuple(config_differences(saved, cfg)) if saved is not None else ("config.toml unreadable",)
         if status is RunStatus.INTERRUPTED:
-            engine = RunFolder(run_dir).engine()
+            engine = RunFolder(run_dir).engine() or "serial"
+        layout = None
+        if engine == "ray" and grid.engine == "ray":
+            layout = (grid.workers, (saved or cfg).env.num_envs // grid.workers)
         copy = None
         if status is RunStatus.NEW:  # a folder of its own, whatever it holds, wins over an archived copy
             copy = next((path for saved, path in archived.get((env, algo, k, seed), ())
                          if not config_differences(saved, cfg)), None)
-        planned.append(PlannedRun(env, algo, k, seed, run_dir, cfg, spec.demos.get(env), status, engine, changes,
-                                  holder, copy))
+        planned.append(PlannedRun(env, algo, k, seed, run_dir, cfg, spec.demos.get(env), status, engine, layout,
+                                  changes, holder, copy))
     return planned

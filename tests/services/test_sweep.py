@@ -17,7 +17,7 @@ import pytest
 
 from conftest import tiny_config
 from services.cli import main as cli_main
-from services.sweep import Job, SweepLock, prepare, ray_capacity, run_sweep
+from services.sweep import Job, SweepLock, prepare, ray_capacity, run_sweep, train_argv
 from vgaifoso_core import config as config_mod
 from vgaifoso_experiments.run_lock import hold_run_lock
 from vgaifoso_core.run_folder import SWEEP_CONFIG_FILE, RunStatus
@@ -48,6 +48,11 @@ def test_sweep_on_ray_runs_side_by_side_skips_and_fails_alone(tmp_path, ip_demos
 algos = ["control-constant"]
 num_demos = [3]
 [[grid]]
+algos = ["control-constant"]
+num_demos = [3]
+seeds = [1]
+engine = "ray"      # a Ray job of its own: 2 workers x 1 env (the tiny config's 2 envs)
+[[grid]]
 algos = ["gaifo"]
 num_demos = [5]     # the demo file holds 3: this run fails
 """)
@@ -58,6 +63,18 @@ num_demos = [5]     # the demo file holds 3: this run fails
     if (os.cpu_count() or 1) >= 2:
         assert events[:2] == ["starting", "starting"], out  # both at once
     root = tmp_path / "root" / IP
+
+    # The Ray-engine run went alone, after the others, on Ray actors with the grid's layout.
+    lines = out.splitlines()
+    on_ray = root / "control-constant" / "demos3" / "seed1"
+    started = next(i for i, line in enumerate(lines) if f"starting {IP}/control-constant/demos3/seed1" in line)
+    assert started > max(i for i, line in enumerate(lines) if "finished" in line and "seed0" in line or "FAILED" in line)
+    assert json.loads((on_ray / "run.json").read_text())["engine"] == "ray"
+    command = next(line for line in (on_ray / "train.log").read_text().splitlines() if line.startswith("=== "))
+    assert "--workers 2 --envs-per-worker 1" in command and "--serial" not in command, command
+    ray_summary = json.loads((on_ray / "summary.json").read_text())
+    assert (ray_summary["iterations"], ray_summary["env_steps"]) == (2, 512)  # 2 x 1 envs x 256 steps, as serial
+    assert f"| {IP}/control-constant/demos3/seed1 | new | done |" in out
     run_dir = root / "control-constant" / "demos3" / "seed0"
     summary = json.loads((run_dir / "summary.json").read_text())
     assert (summary["algo"], summary["seed"], summary["num_demos"], summary["iterations"]) == ("control-constant", 0, 3, 2)
@@ -68,7 +85,7 @@ num_demos = [5]     # the demo file holds 3: this run fails
     assert f"| {IP}/control-constant/demos3/seed0 | new | done |" in out
     failed_log = root / "gaifo" / "demos5" / "seed0" / "train.log"
     assert f"FAILED   {IP}/gaifo/demos5/seed0" in out and f"log: {failed_log}" in out
-    assert "1 of 2 runs failed" in out
+    assert "1 of 3 runs failed" in out
     assert "holds 3 demonstration trajectories but 5 were asked for" in failed_log.read_text()
     assert not (tmp_path / "root" / ".sweep.lock").exists()
 
@@ -81,6 +98,31 @@ num_demos = [5]     # the demo file holds 3: this run fails
     assert {p: p.stat().st_mtime_ns for p in root.rglob("metrics.jsonl")} == before
     assert f"skipped  {IP}/control-constant/demos3/seed0: complete" in out
     assert f"| {IP}/control-constant/demos3/seed0 | complete | skipped |" in out
+    assert f"| {IP}/control-constant/demos3/seed1 | complete | skipped |" in out
+
+
+def test_each_run_starts_or_resumes_on_its_engine(tmp_path, ip_demos):
+    """The train command per engine: --serial, or the grid's Ray layout and the sweep's cluster."""
+    spec = load_spec(write_spec(tmp_path, ip_demos, """
+[[grid]]
+algos = ["gaifo"]
+num_demos = [3]
+[[grid]]
+algos = ["tcn"]
+num_demos = [3]
+engine = "ray"
+"""))
+    serial, ray_run = plan_runs(spec)
+    demos = tmp_path / "demos.npz"
+    assert train_argv(serial, demos, "10.0.0.1:6379")[3:5] == ["train", "--serial"]
+    assert "--address" not in train_argv(serial, demos, "10.0.0.1:6379")
+    argv = train_argv(ray_run, demos, "10.0.0.1:6379")
+    assert "--serial" not in argv
+    assert argv[argv.index("--address"):] == ["--address", "10.0.0.1:6379", "--workers", "2", "--envs-per-worker", "1"]
+    assert "--address" not in train_argv(ray_run, demos)  # no cluster named: $RAY_ADDRESS, else a local Ray
+    resumed = replace(ray_run, status=RunStatus.INTERRUPTED)
+    assert train_argv(resumed, None)[3:] == ["train", "--resume", str(ray_run.run_dir), "--workers", "2",
+                                             "--envs-per-worker", "1"]
 
 
 def start_and_kill(jobs_and_conditions, timeout: float = 240.0) -> None:
