@@ -235,8 +235,8 @@ def _check_engine(keys: _GridKeys, where: str) -> None:
         raise SpecError(f"key '{where}workers' must be an integer in [1, 4096], got {keys.workers}")
 
 
-def _workers_without_ray(where: str, engine: str) -> None:
-    raise SpecError(f"key '{where}workers' sets the Ray engine's rollout workers; these runs train on engine = "
+def _workers_without_ray(where: str, engine: str) -> SpecError:
+    return SpecError(f"key '{where}workers' sets the Ray engine's rollout workers; these runs train on engine = "
                     f"\"{engine}\": add engine = \"ray\" or drop it")
 
 
@@ -272,11 +272,11 @@ def parse_spec(table: dict[str, Any], cwd: Path | None = None, source: Path | No
                 raise SpecError(f"key '{name}' is required (at the top level, or in every [[grid]])")
         engine = part.engine or top.engine or "serial"
         if part.workers is not None and engine != "ray":
-            _workers_without_ray(where, engine)
+            raise _workers_without_ray(where, engine)
         grids.append(Grid(algos, envs, part.num_demos or top.num_demos or (10,), part.seeds or top.seeds or (0,),
                           engine, part.workers or top.workers or 2))
     if top.workers is not None and all(g.engine != "ray" for g in grids):
-        _workers_without_ray("", "serial")
+        raise _workers_without_ray("", "serial")
     all_envs = {e for g in grids for e in g.envs}
 
     def resolve(p: str) -> Path:
