@@ -324,15 +324,15 @@ def parse_spec(table: dict[str, Any], cwd: Path | None = None, source: Path | No
                      env_configs=per_env["env_configs"], demos=per_env["demos"], overrides=overrides,
                      env_overrides=env_overrides, cpus_per_run=top.cpus_per_run, gpus_per_run=top.gpus_per_run,
                      archives=archives, source=source)
-    # Build one config per env now, so a bad override or file fails before anything runs.
-    for env in spec.envs:
-        run_config(spec, env, grids[0].algos[0], grids[0].num_demos[0], grids[0].seeds[0])
+    # Build one config per env now, so a bad override or file fails before anything runs; its env
+    # section (what the Ray workers share) is the same for every grid point of that env.
+    first = (grids[0].algos[0], grids[0].num_demos[0], grids[0].seeds[0])
+    num_envs = {env: run_config(spec, env, *first).env.num_envs for env in spec.envs}
     for i, g in enumerate(grids):
         for env in g.envs if g.engine == "ray" else ():
-            num_envs = run_config(spec, env, g.algos[0], g.num_demos[0], g.seeds[0]).env.num_envs
-            if num_envs % g.workers:
+            if (n := num_envs[env]) % g.workers:
                 raise SpecError(f"key '{f'grid[{i}].' if raw_grids else ''}workers': {g.workers} Ray workers cannot "
-                                f"share {env}'s env.num_envs = {num_envs} evenly; choose a divisor of {num_envs}")
+                                f"share {env}'s env.num_envs = {n} evenly; choose a divisor of {n}")
     return spec
 
 
